@@ -74,6 +74,33 @@ def onnx_policy(path, **kwargs) -> OnnxPolicy:
     return OnnxPolicy(path, cache_dir=None, **kwargs)
 
 
+@pytest.mark.parametrize("use_rgb, channels", [(False, 3), (False, 6), (True, 6)])
+def test_export_encoder_equals_encode_observation(use_rgb, channels):
+    """The export's rewritten encoder (normalization folded in, ReLU after the max) is the same
+    function as the policy's, for xyz clouds, xyz of an xyzrgb cloud, and xyzrgb."""
+    from fastdp.policy.export import _ObservationEncoder
+
+    cfg = PolicyConfig(**TINY, **VARIANTS["mamba"], use_rgb=use_rgb, point_dim=3 + 3 * use_rgb)
+    rng = np.random.default_rng(3)
+    data = {
+        "point_cloud": rng.normal(size=(200, channels)).astype(np.float32) * 0.4 + 0.1,
+        "agent_pos": rng.normal(size=(200, cfg.agent_pos_dim)).astype(np.float32),
+        "action": rng.uniform(-1, 1, (200, cfg.action_dim)).astype(np.float32),
+    }
+    torch.manual_seed(3)
+    policy = FastDPPolicy(cfg, LimitsNormalizer.fit(data)).eval()
+    cloud = torch.randn(3, cfg.n_obs_steps, cfg.num_points, channels)
+    agent_pos = torch.randn(3, cfg.n_obs_steps, cfg.agent_pos_dim)
+    with torch.no_grad():
+        expected = policy.encode_observation(
+            policy.normalizer.normalize("point_cloud", cloud),
+            policy.normalizer.normalize("agent_pos", agent_pos),
+        )
+        got = _ObservationEncoder(policy)(cloud, agent_pos)
+    assert got.shape == expected.shape
+    torch.testing.assert_close(got, expected, atol=1e-5, rtol=1e-5)
+
+
 def test_graphs_pass_the_checker_and_carry_the_metadata(exported):
     policy, path, result, _ = exported
     cfg = policy.config

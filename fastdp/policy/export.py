@@ -51,8 +51,10 @@ MISH_SATURATES_ABOVE = 20.0  # tanh(softplus(x)) == 1 in float32 beyond this
 
 
 def softplus_exp_log(x: torch.Tensor) -> torch.Tensor:
-    """softplus as log(1 + exp(x)), linear above the threshold (no overflow, no Softplus op)."""
-    return torch.where(x > SOFTPLUS_LINEAR_ABOVE, x, torch.log(torch.exp(x) + 1.0))
+    """softplus as max(x, log(1 + exp(min(x, 20)))): torch's linear branch above 20, no overflow,
+    and Clip/Exp/Add/Log/Max only (onnxruntime's Softplus op and Greater+Where are slow)."""
+    exp = torch.exp(torch.clamp(x, max=SOFTPLUS_LINEAR_ABOVE))
+    return torch.maximum(x, torch.log(exp + 1.0))
 
 
 def mish_exp_div(x: torch.Tensor, inplace: bool = False) -> torch.Tensor:
@@ -86,6 +88,20 @@ def _causal_conv_band(conv: nn.Conv1d, length: int) -> torch.Tensor:
     return band
 
 
+def _conv_as_matmul(conv: nn.Conv1d, length: int) -> tuple[torch.Tensor, torch.Tensor]:
+    """A "same"-padded conv1d over L tokens as windows = shift @ x, y = windows @ weight + bias:
+    shift (L K, L) selects token t + j - pad for row t K + j (zero rows in the padding), so
+    (B, L K, H_in) reshapes to the windows (B, L, K H_in); weight (K H_in, H_out)."""
+    weight = conv.weight.detach()  # (H_out, H_in, K)
+    kernel, pad = weight.shape[-1], conv.padding[0]
+    shift = torch.zeros(length * kernel, length, dtype=weight.dtype)
+    for t in range(length):
+        for j in range(kernel):
+            if 0 <= t + j - pad < length:
+                shift[t * kernel + j, t + j - pad] = 1.0
+    return shift, weight.permute(2, 1, 0).reshape(-1, weight.shape[0]).contiguous()
+
+
 class _MambaDenoiser(nn.Module):
     """`FastDPBackbone.prepare`/`denoise`, re-expressed for a small ONNX graph (same function)."""
 
@@ -107,6 +123,9 @@ class _MambaDenoiser(nn.Module):
             const[..., :hidden] += 1.0
         self.register_buffer("film_const", const.reshape(self.n_steps, -1, hidden))
         self.register_buffer("film_weight", torch.cat([w[:, embed_dim:] for w in weights]).detach())
+        shift, weight = _conv_as_matmul(backbone.head_conv, horizon)
+        self.register_buffer("head_shift", shift)
+        self.register_buffer("head_weight", weight)
         for i, layer in enumerate(backbone.layers):
             self.register_buffer(f"conv_band_{i}", _causal_conv_band(layer.mixer.conv1d, horizon))
             A_t = -torch.exp(layer.mixer.A_log.detach()).T.contiguous()  # (N, d_inner)
@@ -131,9 +150,9 @@ class _MambaDenoiser(nn.Module):
             x = h + self._mixer(i, layer.mixer, normed)
         norm = model.norm_f
         x = F.layer_norm(x, norm.normalized_shape, norm.weight, norm.bias, norm.eps)
-        conv = model.head_conv
-        x = F.conv1d(x.transpose(1, 2), conv.weight, conv.bias, padding=conv.padding)  # (B, H, L)
-        x = mish_exp_div(x).transpose(1, 2)  # (B, L, H)
+        # the head conv as one matmul: the constant shift matrix gathers every token's window
+        windows = (self.head_shift @ x).reshape(x.shape[0], x.shape[1], -1)  # (B, L, K * H)
+        x = mish_exp_div(windows @ self.head_weight + model.head_conv.bias)  # (B, L, H)
         return F.linear(x, model.head.weight, model.head.bias)
 
     def _mixer(self, i: int, mixer, x: torch.Tensor) -> torch.Tensor:
@@ -154,9 +173,50 @@ class _MambaDenoiser(nn.Module):
         for t in range(1, len(drives)):
             states.append(decays[t] * states[-1] + drives[t])
         states = torch.cat(states, dim=1)  # (B, L, N, d_inner)
-        y = (states * C.unsqueeze(-1)).sum(2)  # (B, L, d_inner)
+        y = (C.unsqueeze(2) @ states).squeeze(2)  # (B, L, 1, N) @ (B, L, N, d_inner)
         y = torch.addcmul(y, u, mixer.D) * F.silu(z)
         return F.linear(y, mixer.out_proj.weight)
+
+
+class _ObservationEncoder(nn.Module):
+    """`policy.encode_observation` of the normalized observation, written for ONNX Runtime (same
+    function): the point normalization is folded into the first linear; the points of all frames
+    are one (B T_o N, C) matrix, so each linear and its bias become one Gemm; and the last ReLU
+    runs after the max-pool, on (B T_o, 256) instead of (B T_o N, 256): ReLU is monotonic, so
+    max(relu(x)) = relu(max(x))."""
+
+    def __init__(self, policy):
+        super().__init__()
+        self.encoder, self.normalizer = policy.obs_encoder, policy.normalizer
+        first = self.encoder.point_mlp[0].linear
+        scale, offset = (torch.as_tensor(v) for v in self.normalizer.scale_offset("point_cloud"))
+        dim = self.encoder.point_dim
+        with torch.no_grad():  # W (s x + o) + b = (W diag s) x + (W o + b)
+            weight = first.weight * scale[:dim]
+            bias = first.bias + first.weight @ offset[:dim]
+        self.register_buffer("first_weight", weight.contiguous())
+        self.register_buffer("first_bias", bias)
+
+    def forward(self, point_cloud: torch.Tensor, agent_pos: torch.Tensor) -> torch.Tensor:
+        encoder = self.encoder
+        batch_frames, points = point_cloud.shape[0] * point_cloud.shape[1], point_cloud.shape[2]
+        x = point_cloud[..., : encoder.point_dim].reshape(-1, encoder.point_dim)
+        last = len(encoder.point_mlp) - 1
+        for i, layer in enumerate(encoder.point_mlp):
+            weight, bias = (
+                (self.first_weight, self.first_bias)
+                if i == 0
+                else (layer.linear.weight, layer.linear.bias)
+            )
+            norm = layer.norm
+            x = F.layer_norm(F.linear(x, weight, bias), norm.normalized_shape, norm.weight,
+                             norm.bias, norm.eps)  # fmt: skip
+            if i < last:
+                x = F.relu(x)
+        pooled = F.relu(x.reshape(batch_frames, points, -1).amax(dim=1))  # (B T_o, C)
+        state = self.normalizer.normalize("agent_pos", agent_pos).flatten(0, 1)
+        features = torch.cat([encoder.point_proj(pooled), encoder.state_mlp(state)], dim=-1)
+        return features.reshape(point_cloud.shape[0], -1)  # (B, T_o * F)
 
 
 class _BackboneDenoiser(nn.Module):
@@ -183,6 +243,7 @@ class ChunkGraph(nn.Module):
     def __init__(self, policy, timesteps: list[int], warm: bool):
         super().__init__()
         self.policy, self.timesteps, self.warm = policy, list(timesteps), warm
+        self.encoder = _ObservationEncoder(policy)
         if policy.config.backbone == "mamba":
             self.denoiser = _MambaDenoiser(policy.model, self.timesteps, policy.config.horizon)
         else:
@@ -190,9 +251,7 @@ class ChunkGraph(nn.Module):
 
     def forward(self, point_cloud, agent_pos, noise, prior=None):
         policy, norm, cfg = self.policy, self.policy.normalizer, self.policy.config
-        cond = policy.encode_observation(
-            norm.normalize("point_cloud", point_cloud), norm.normalize("agent_pos", agent_pos)
-        )  # (B, T_o * F)
+        cond = self.encoder(point_cloud, agent_pos)  # (B, T_o * F)
         prior_n = norm.normalize("action", prior) if self.warm else None
         if policy.prior_encoder is not None:
             if prior_n is None:  # cold rows see the learned "no prior" embedding
