@@ -40,6 +40,8 @@ VARIANTS = {
     "unet": dict(
         backbone="unet", unet_down_dims=(8, 16, 32), num_inference_steps=3, warmup_steps=2
     ),
+    # the mamba policy with the fused-scan custom op (fastdp/deploy/scan_op.c)
+    "mamba-fused": dict(backbone="mamba", n_layers=2, hidden_dim=32),
 }
 
 
@@ -65,7 +67,13 @@ def make_policy(variant: str, seed: int = 0) -> FastDPPolicy:
 def exported(request, tmp_path_factory):
     policy = make_policy(request.param)
     path = tmp_path_factory.mktemp(request.param) / "policy.onnx"
-    result = export_policy(policy, path, task="metaworld/reach", verify=False)
+    result = export_policy(
+        policy,
+        path,
+        task="metaworld/reach",
+        verify=False,
+        fused_scan=request.param.endswith("fused"),
+    )
     cache = path.parent / "ort-cache"  # ORT optimizes each graph once for the whole module
     return policy, path, result, lambda **kwargs: OnnxPolicy(path, cache_dir=cache, **kwargs)
 
@@ -366,3 +374,64 @@ def test_cli_user_errors_exit_2(tmp_path, monkeypatch, capsys):
     not_onnx.write_text("junk")
     with pytest.raises(Exception, match="not a loadable ONNX model"):
         OnnxPolicy(not_onnx, cache_dir=None)
+
+
+def _scan_node_session(shapes: dict[str, tuple[int, ...]]):
+    """An onnxruntime session of one ai.fastdp::SelectiveScan node (library built on demand)."""
+    import onnxruntime as ort
+    from onnx import TensorProto, helper
+
+    from fastdp.deploy.scan_op import DOMAIN, OP_TYPE, library_path
+
+    names = list(shapes)
+    graph = helper.make_graph(
+        [helper.make_node(OP_TYPE, names, ["y"], domain=DOMAIN)],
+        "scan",
+        [helper.make_tensor_value_info(n, TensorProto.FLOAT, shapes[n]) for n in names],
+        [helper.make_tensor_value_info("y", TensorProto.FLOAT, None)],
+    )
+    model = helper.make_model(
+        graph, opset_imports=[helper.make_opsetid("", 17), helper.make_opsetid(DOMAIN, 1)]
+    )
+    options = ort.SessionOptions()
+    options.register_custom_ops_library(str(library_path()))
+    return ort.InferenceSession(
+        model.SerializeToString(), options, providers=["CPUExecutionProvider"]
+    )
+
+
+@pytest.mark.parametrize("batch, dim", [(1, 64), (3, 40)])  # 40: not a multiple of the block
+def test_fused_scan_op_equals_the_pytorch_scan(batch, dim):
+    from fastdp.policy.scan import selective_scan_tokens
+
+    length, n_state = 8, 16
+    rng = np.random.default_rng(dim)
+    shapes = {
+        "u": (batch, length, dim), "delta": (batch, length, dim), "A": (n_state, dim),
+        "Bm": (batch, length, n_state), "Cm": (batch, length, n_state), "Dskip": (dim,),
+        "z": (batch, length, dim),
+    }  # fmt: skip
+    x = {k: rng.normal(size=shape).astype(np.float32) for k, shape in shapes.items()}
+    x["delta"] = x["delta"] * 3 - 2
+    x["delta"][0, 0, :6] = [30.0, 20.5, 19.5, -14.0, -25.0, 0.0]  # both softplus branches
+    x["A"] = -np.exp(x["A"]).astype(np.float32) * 4
+    x["z"] *= 6  # silu far into both tails
+    got = _scan_node_session(shapes).run(None, x)[0]
+    t = {k: torch.from_numpy(v) for k, v in x.items()}
+    expected = selective_scan_tokens(
+        t["u"], t["delta"], t["A"].T, t["Bm"], t["Cm"], t["Dskip"], t["z"], delta_softplus=True
+    ).numpy()
+    assert got.shape == expected.shape
+    np.testing.assert_allclose(got, expected, rtol=2e-5, atol=2e-5 * np.abs(expected).max())
+
+
+def test_fused_scan_needs_a_compiler_and_the_mamba_backbone(tmp_path, monkeypatch):
+    from fastdp.deploy.scan_op import library_path
+    from fastdp.errors import FastDPError
+
+    monkeypatch.setenv("CC", "no-such-compiler-fastdp")
+    with pytest.raises(FastDPError, match="needs a C compiler"):
+        library_path(tmp_path)
+    with pytest.raises(FastDPError, match="mamba backbone"):
+        export_policy(make_policy("unet"), tmp_path / "p.onnx", fused_scan=True)
+    assert not (tmp_path / "p.onnx").exists()

@@ -36,6 +36,13 @@ def export_command(
         "--verify/--no-verify",
         help="Compare the exported graphs with the PyTorch policy on random inputs.",
     ),
+    fused_scan: bool = typer.Option(
+        False,
+        "--fused-scan",
+        help="One fastdp custom op per Mamba block instead of ~30 stock ONNX nodes: faster on "
+        "CPU, but the graph then runs only through fastdp.deploy (built with the system C "
+        "compiler on first load), not in a plain onnxruntime.",
+    ),
 ) -> None:
     """Export a trained policy to ONNX: observation history + noise (+ prior) -> action chunk."""
     from fastdp.policy.export import export_run
@@ -50,12 +57,15 @@ def export_command(
             warmup_steps=warmup_steps,
             opset=opset,
             verify=verify,
+            fused_scan=fused_scan,
         )
     meta = result.metadata
     table = Table(title=f"fastdp export: {meta['backbone']} policy", show_header=False)
     table.add_column(style="bold")
     table.add_column()
     table.add_row("task", meta["task"] or "-")
+    if fused_scan:
+        table.add_row("scan", "fused custom op ai.fastdp::SelectiveScan (load with fastdp.deploy)")
     table.add_row(
         "horizons",
         f"T_o={meta['n_obs_steps']}  T_p={meta['horizon']}  T_a={meta['n_action_steps']}",

@@ -27,6 +27,7 @@ from typing import Any
 import numpy as np
 import onnxruntime as ort
 
+from fastdp.deploy.scan_op import library_path, uses_scan_op
 from fastdp.errors import FastDPError
 
 METADATA_FORMAT = "fastdp.onnx_policy/1"
@@ -79,6 +80,8 @@ def _open_session(
 ) -> ort.InferenceSession:
     if not path.is_file():
         raise FastDPError(f"no ONNX policy at {path}")
+    if uses_scan_op(path):  # an export with --fused-scan: register the custom op's library
+        options.register_custom_ops_library(str(library_path()))
     try:
         return ort.InferenceSession(
             str(path), options, providers=list(providers or ["CPUExecutionProvider"])

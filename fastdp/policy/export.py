@@ -41,6 +41,7 @@ from torch import nn
 
 import fastdp
 from fastdp.errors import FastDPError
+from fastdp.policy.scan import selective_scan_tokens
 
 MIN_OPSET = 17  # LayerNormalization
 INPUTS_COLD = ("point_cloud", "agent_pos", "noise")
@@ -88,6 +89,24 @@ def _causal_conv_band(conv: nn.Conv1d, length: int) -> torch.Tensor:
     return band
 
 
+class _FusedScan(torch.autograd.Function):
+    """(scan + D u) * silu(z) of one Mamba block: a single `ai.fastdp::SelectiveScan` node when
+    traced for ONNX (the custom op of fastdp/deploy/scan_op.c), the same computation otherwise.
+    Inputs: u, delta before softplus, z (B, L, d_inner); A_t (N, d_inner); B, C (B, L, N); D."""
+
+    @staticmethod
+    def forward(ctx, u, delta, A_t, B, C, D, z):
+        return selective_scan_tokens(u, delta, A_t.T, B, C, D, z, delta_softplus=True)
+
+    @staticmethod
+    def symbolic(g, u, delta, A_t, B, C, D, z):
+        from fastdp.deploy.scan_op import DOMAIN, OP_TYPE
+
+        out = g.op(f"{DOMAIN}::{OP_TYPE}", u, delta, A_t, B, C, D, z)
+        out.setType(u.type())
+        return out
+
+
 def _conv_as_matmul(conv: nn.Conv1d, length: int) -> tuple[torch.Tensor, torch.Tensor]:
     """A "same"-padded conv1d over L tokens as windows = shift @ x, y = windows @ weight + bias:
     shift (L K, L) selects token t + j - pad for row t K + j (zero rows in the padding), so
@@ -105,9 +124,9 @@ def _conv_as_matmul(conv: nn.Conv1d, length: int) -> tuple[torch.Tensor, torch.T
 class _MambaDenoiser(nn.Module):
     """`FastDPBackbone.prepare`/`denoise`, re-expressed for a small ONNX graph (same function)."""
 
-    def __init__(self, backbone, timesteps: list[int], horizon: int):
+    def __init__(self, backbone, timesteps: list[int], horizon: int, fused_scan: bool = False):
         super().__init__()
-        self.backbone = backbone
+        self.backbone, self.fused_scan = backbone, fused_scan
         self.n_steps, self.n_layers = len(timesteps), len(backbone.layers)
         hidden = backbone.action_encoder.out_features
         with torch.no_grad():
@@ -165,7 +184,11 @@ class _MambaDenoiser(nn.Module):
         dt, B, C = F.linear(u, mixer.x_proj.weight).split(
             [mixer.dt_rank, d_state, d_state], dim=-1
         )  # (B, L, R), (B, L, N), (B, L, N)
-        delta = softplus_exp_log(F.linear(dt, mixer.dt_proj.weight, mixer.dt_proj.bias))
+        delta = F.linear(dt, mixer.dt_proj.weight, mixer.dt_proj.bias)  # before softplus
+        if self.fused_scan:
+            y = _FusedScan.apply(u, delta, getattr(self, f"A_t_{i}"), B, C, mixer.D, z)
+            return F.linear(y, mixer.out_proj.weight)
+        delta = softplus_exp_log(delta)
         decay = torch.exp(delta.unsqueeze(2) * getattr(self, f"A_t_{i}"))  # (B, L, N, d_inner)
         drive = B.unsqueeze(-1) * (delta * u).unsqueeze(2)  # (B, L, N, d_inner)
         decays, drives = decay.split(1, dim=1), drive.split(1, dim=1)  # L x (B, 1, N, d_inner)
@@ -240,12 +263,14 @@ class ChunkGraph(nn.Module):
     sqrt(abar_k) (prior + warmup_std noise) at k = timesteps[0], as `FastDPPolicy.predict_action`.
     """
 
-    def __init__(self, policy, timesteps: list[int], warm: bool):
+    def __init__(self, policy, timesteps: list[int], warm: bool, fused_scan: bool = False):
         super().__init__()
         self.policy, self.timesteps, self.warm = policy, list(timesteps), warm
         self.encoder = _ObservationEncoder(policy)
         if policy.config.backbone == "mamba":
-            self.denoiser = _MambaDenoiser(policy.model, self.timesteps, policy.config.horizon)
+            self.denoiser = _MambaDenoiser(
+                policy.model, self.timesteps, policy.config.horizon, fused_scan
+            )
         else:
             self.denoiser = _BackboneDenoiser(policy.model, self.timesteps)
 
@@ -307,11 +332,14 @@ def export_policy(
     opset: int = MIN_OPSET,
     task: str | None = None,
     verify: bool = True,
+    fused_scan: bool = False,
 ) -> ExportResult:
     """Write `out` (cold graph) and, with warm-up, `out`'s `.warm.onnx` sibling; check and verify.
 
     num_steps / warmup_steps: DDIM steps of cold / warm chunks (default: the policy config's);
-    warmup: export the warm graph (default: config.warmup); verify: compare with predict_action.
+    warmup: export the warm graph (default: config.warmup); verify: compare with predict_action;
+    fused_scan: one `ai.fastdp::SelectiveScan` custom-op node per Mamba block (fastdp.deploy
+    builds its library with the system C compiler when the graph is loaded).
     """
     import onnx
 
@@ -324,6 +352,8 @@ def export_policy(
     if not MIN_OPSET <= opset <= max_opset:
         raise FastDPError(f"--opset must be in {MIN_OPSET}..{max_opset}, got {opset}")
     cfg, scheduler = policy.config, policy.scheduler
+    if fused_scan and cfg.backbone != "mamba":
+        raise FastDPError(f"--fused-scan is for the mamba backbone; this policy is {cfg.backbone}")
     policy = policy.to("cpu").eval()
     cold_steps = scheduler.inference_timesteps(
         cfg.num_inference_steps if num_steps is None else num_steps
@@ -358,6 +388,7 @@ def export_policy(
         "condition_on_prior": "true" if cfg.condition_on_prior else "false",
         "prediction_type": cfg.prediction_type,
         "opset": opset,
+        "fused_scan": "true" if fused_scan else "false",
     }
     metadata = {key: str(value) for key, value in metadata.items()}
     out.parent.mkdir(parents=True, exist_ok=True)
@@ -368,8 +399,8 @@ def export_policy(
         warm_graph_path(out).unlink()  # a stale warm graph of an earlier export would be loaded
     graphs = []
     for kind, path, timesteps in plans:
-        graph = ChunkGraph(policy, timesteps, warm=kind == "warm").eval()
-        _export_graph(graph, path, kind, opset, {**metadata, "graph": kind})
+        graph = ChunkGraph(policy, timesteps, warm=kind == "warm", fused_scan=fused_scan).eval()
+        _export_graph(graph, path, kind, opset, {**metadata, "graph": kind}, fused_scan)
         model = onnx.load(str(path))
         onnx.checker.check_model(model, full_check=True)
         graphs.append(ExportedGraph(kind, path, len(timesteps), timesteps, len(model.graph.node)))
@@ -399,9 +430,13 @@ def example_inputs(policy, batch: int = 1, seed: int = 0, warm: bool = True):
     return inputs
 
 
-def _export_graph(graph: ChunkGraph, path: Path, kind: str, opset: int, metadata: dict) -> None:
+def _export_graph(
+    graph: ChunkGraph, path: Path, kind: str, opset: int, metadata: dict, fused_scan: bool
+) -> None:
     """Trace `graph` to `path` (atomically) with a dynamic batch axis and the metadata props."""
     import onnx
+
+    from fastdp.deploy.scan_op import DOMAIN
 
     names = INPUTS_WARM if kind == "warm" else INPUTS_COLD
     args = tuple(example_inputs(graph.policy, batch=2, warm=kind == "warm").values())
@@ -413,7 +448,7 @@ def _export_graph(graph: ChunkGraph, path: Path, kind: str, opset: int, metadata
             torch.onnx.export(
                 graph, args, str(tmp), dynamo=False, opset_version=opset,
                 input_names=list(names), output_names=[OUTPUT], dynamic_axes=dynamic,
-                do_constant_folding=True,
+                do_constant_folding=True, custom_opsets={DOMAIN: 1} if fused_scan else None,
             )  # fmt: skip
         model = onnx.load(str(tmp))
         model.producer_name, model.producer_version = "fastdp", fastdp.__version__

@@ -1,0 +1,70 @@
+"""The fused selective-scan custom op for onnxruntime (`scan_op.c`), built on first use.
+
+`fastdp export --fused-scan` writes graphs whose Mamba blocks call one `ai.fastdp::SelectiveScan`
+node each instead of ~30 stock nodes (docs/deployment.md). onnxruntime runs such a graph once the
+op's shared library is registered with the session: `library_path()` compiles `scan_op.c` with the
+system C compiler (`$CC`, else `cc`) into the cache directory, once per source, compiler and
+machine, and returns the library's path. Standard library only: importing this does not import
+torch.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import os
+import platform
+import shutil
+import subprocess
+import tempfile
+from pathlib import Path
+
+from fastdp.errors import FastDPError
+
+DOMAIN = "ai.fastdp"
+OP_TYPE = "SelectiveScan"
+SOURCE = Path(__file__).with_name("scan_op.c")
+# -fno-trapping-math lets gcc vectorize the branch-free exp/log; -march=native because the library
+# is built on the machine that runs it
+CFLAGS = (
+    "-O3", "-march=native", "-mprefer-vector-width=512", "-fno-math-errno", "-fno-trapping-math",
+    "-fPIC", "-shared",
+)  # fmt: skip
+
+
+def _default_dir() -> Path:
+    base = os.environ.get("XDG_CACHE_HOME") or Path.home() / ".cache"
+    return Path(base) / "fastdp" / "ops"
+
+
+def uses_scan_op(model_path: str | Path) -> bool:
+    """True when the ONNX file at `model_path` has nodes of the fastdp op domain."""
+    return DOMAIN.encode() in Path(model_path).read_bytes()
+
+
+def library_path(cache_dir: str | Path | None = None) -> Path:
+    """The compiled custom-op library (built now if this source, compiler and CPU have none)."""
+    compiler = os.environ.get("CC", "cc")
+    if shutil.which(compiler) is None:
+        raise FastDPError(
+            f"the fused-scan graph needs a C compiler to build its onnxruntime op: '{compiler}' is "
+            "not on PATH (install gcc or set CC, or export without --fused-scan)"
+        )
+    source = SOURCE.read_bytes()
+    key = hashlib.sha256(
+        source + " ".join((compiler, *CFLAGS, platform.machine(), platform.node())).encode()
+    ).hexdigest()[:16]
+    directory = Path(cache_dir) if cache_dir is not None else _default_dir()
+    library = directory / f"libfastdp_scan-{key}.so"
+    if library.is_file():
+        return library
+    directory.mkdir(parents=True, exist_ok=True)
+    with tempfile.TemporaryDirectory(dir=directory) as tmp:
+        built = Path(tmp) / library.name
+        result = subprocess.run(
+            [compiler, *CFLAGS, str(SOURCE), "-o", str(built)], capture_output=True, text=True
+        )
+        if result.returncode != 0:
+            first = (result.stderr.strip().splitlines() or ["no message"])[0]
+            raise FastDPError(f"building the fused-scan op with '{compiler}' failed: {first}")
+        os.replace(built, library)  # atomic: a concurrent build ends with the same file
+    return library
