@@ -1,5 +1,9 @@
 """Deployment latency per action chunk, batch 1: eager PyTorch, torch.compile, ONNX Runtime.
 
+ONNX Runtime runs two exports of each FastDP case: stock ONNX ops, and `--fused-scan` (one
+fastdp custom op per Mamba block). Eager PyTorch and the ONNX Runtime graphs are timed in
+alternating rounds, so that the ratios in a row compare the same machine state.
+
 For FastDP warm (5 steps), FastDP cold (10) and the U-Net (10; the small preset unless --unet full)
 with Meta-World shapes (512 points, agent_pos 9, action 4, T_o 2, T_p 8). Also: MACs per chunk,
 this machine's measured matmul rate (a batch-1-shaped and a large one) and the latency floor they
@@ -53,6 +57,22 @@ def percentiles(seconds: list[float]) -> dict[str, float]:
     return {"p50": float(np.percentile(ms, 50)), "p95": float(np.percentile(ms, 95)), "n": len(ms)}
 
 
+def time_interleaved(fns: dict, calls: dict[str, int], rounds: int = 10) -> dict[str, dict]:
+    """p50/p95 of each callable, timed in `rounds` alternating rounds (calls[name] / rounds calls
+    of each per round), so that a slow spell on a shared machine hits every case alike."""
+    seconds: dict[str, list[float]] = {name: [] for name in fns}
+    for fn in fns.values():
+        for _ in range(3):
+            fn()
+    for _ in range(rounds):
+        for name, fn in fns.items():
+            for _ in range(max(1, calls[name] // rounds)):
+                start = time.perf_counter()
+                fn()
+                seconds[name].append(time.perf_counter() - start)
+    return {name: {**percentiles(s), "min": min(s) * 1e3} for name, s in seconds.items()}
+
+
 def time_calls(fn, calls: int, warmup: int = 5) -> dict[str, float]:
     for _ in range(warmup):
         fn()
@@ -103,8 +123,6 @@ def run_case(case: Case, args, workdir: Path, rates: dict[str, float]) -> dict:
     def eager():
         return policy.predict_action(obs_t, warm_start=prior_t, noise=inputs["noise"])
 
-    row["eager"] = time_calls(eager, args.torch_calls)
-
     row["compile"] = None
     if not args.no_compile:
         # predict_action runs under torch.inference_mode, which dynamo's guards reject here;
@@ -124,19 +142,26 @@ def run_case(case: Case, args, workdir: Path, rates: dict[str, float]) -> dict:
         except Exception as exc:  # noqa: BLE001 - no compiler toolchain etc.: report, go on
             row["compile_error"] = f"{type(exc).__name__}: {str(exc).splitlines()[0][:120]}"
 
-    path = workdir / f"{case.name.replace(' ', '_')}.onnx"
-    start = time.perf_counter()
-    result = export_policy(policy, path, warmup=case.warm, verify=False)
-    row["export_s"] = time.perf_counter() - start
-    graph = result.graphs[-1]
-    row["nodes"], row["ort_nodes"] = graph.nodes, graph.optimized_nodes
-    runtime = OnnxPolicy(path, threads=args.threads, cache_dir=workdir / "cache")
     obs = {k: v.numpy() for k, v in obs_t.items()}
     prior = inputs["prior"].numpy() if case.warm else None
     noise = inputs["noise"].numpy()
-    row["ort"] = time_calls(lambda: runtime(obs, prior, noise), args.ort_calls)
-    row["ort_vs_eager"] = row["ort"]["p50"] / row["eager"]["p50"]
-    row["ort_vs_floor"] = row["ort"]["p50"] / row["floor_ms_large"]
+    fns, calls = {"eager": eager}, {"eager": args.torch_calls}
+    variants = [("ort", False)] + ([("ort_fused", True)] if case.config.backbone == "mamba" else [])
+    for key, fused in variants:
+        path = workdir / f"{case.name.replace(' ', '_')}{'_fused' if fused else ''}.onnx"
+        start = time.perf_counter()
+        result = export_policy(policy, path, warmup=case.warm, verify=False, fused_scan=fused)
+        row[f"{key}_export_s"] = time.perf_counter() - start
+        graph = result.graphs[-1]
+        row[f"{key}_nodes"], row[f"{key}_ort_nodes"] = graph.nodes, graph.optimized_nodes
+        runtime = OnnxPolicy(path, threads=args.threads, cache_dir=workdir / "cache")
+        fns[key], calls[key] = (lambda r=runtime: r(obs, prior, noise)), args.ort_calls
+    row.update(time_interleaved(fns, calls))
+    row.setdefault("ort_fused", None)
+    for key in ("ort", "ort_fused"):
+        if row[key] is not None:
+            row[f"{key}_vs_eager"] = row[key]["p50"] / row["eager"]["p50"]
+            row[f"{key}_vs_floor"] = row[key]["p50"] / row["floor_ms_large"]
     return row
 
 
@@ -144,6 +169,7 @@ def render(rows: list[dict], rates: dict[str, float], args) -> tuple[Table, str]
     columns = [
         "case", "params", "MACs/chunk", "floor (large / b1 mm)", "eager p50 / p95",
         "compile p50 / p95", "ORT p50 / p95", "ORT / eager", "ORT / floor", "ONNX nodes (ORT)",
+        "ORT fused-scan p50 / p95", "fused / eager", "fused / floor", "fused nodes (ORT)",
     ]  # fmt: skip
     table = Table(title=f"latency per chunk, batch 1, {args.threads} thread(s), ms")
     for column in columns:
@@ -166,11 +192,17 @@ def render(rows: list[dict], rates: dict[str, float], args) -> tuple[Table, str]
             f"{row['floor_ms_large']:.2f} / {row['floor_ms_batch1']:.2f}",
             pair(row["eager"]),
             compile_cell,
-            pair(row["ort"]),
-            f"{row['ort_vs_eager']:.2f}x",
-            f"{row['ort_vs_floor']:.1f}x",
-            f"{row['nodes']} ({row['ort_nodes']})",
         ]
+        for key in ("ort", "ort_fused"):
+            if row[key] is None:
+                cells += ["-"] * 4
+                continue
+            cells += [
+                pair(row[key]),
+                f"{row[f'{key}_vs_eager']:.2f}x",
+                f"{row[f'{key}_vs_floor']:.1f}x",
+                f"{row[f'{key}_nodes']} ({row[f'{key}_ort_nodes']})",
+            ]
         table.add_row(*cells)
         lines.append("| " + " | ".join(cells) + " |")
     note = (

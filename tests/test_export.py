@@ -376,8 +376,8 @@ def test_cli_user_errors_exit_2(tmp_path, monkeypatch, capsys):
         OnnxPolicy(not_onnx, cache_dir=None)
 
 
-def _scan_node_session(shapes: dict[str, tuple[int, ...]]):
-    """An onnxruntime session of one ai.fastdp::SelectiveScan node (library built on demand)."""
+def _mamba_inner_session(shapes: dict[str, tuple[int, ...]]):
+    """An onnxruntime session of one ai.fastdp::MambaInner node (library built on demand)."""
     import onnxruntime as ort
     from onnx import TensorProto, helper
 
@@ -386,7 +386,7 @@ def _scan_node_session(shapes: dict[str, tuple[int, ...]]):
     names = list(shapes)
     graph = helper.make_graph(
         [helper.make_node(OP_TYPE, names, ["y"], domain=DOMAIN)],
-        "scan",
+        "mamba_inner",
         [helper.make_tensor_value_info(n, TensorProto.FLOAT, shapes[n]) for n in names],
         [helper.make_tensor_value_info("y", TensorProto.FLOAT, None)],
     )
@@ -400,29 +400,40 @@ def _scan_node_session(shapes: dict[str, tuple[int, ...]]):
     )
 
 
-@pytest.mark.parametrize("batch, dim", [(1, 64), (3, 40)])  # 40: not a multiple of the block
-def test_fused_scan_op_equals_the_pytorch_scan(batch, dim):
-    from fastdp.policy.scan import selective_scan_tokens
+@pytest.mark.parametrize("batch, d_model", [(1, 32), (3, 20)])  # d_inner 40: not a full block
+def test_fused_mamba_op_equals_the_mamba_block(batch, d_model):
+    """in_proj -> the custom op -> out_proj is MambaBlock.forward, with deltas in both softplus
+    branches and gates far into both silu tails."""
+    import math
 
-    length, n_state = 8, 16
-    rng = np.random.default_rng(dim)
-    shapes = {
-        "u": (batch, length, dim), "delta": (batch, length, dim), "A": (n_state, dim),
-        "Bm": (batch, length, n_state), "Cm": (batch, length, n_state), "Dskip": (dim,),
-        "z": (batch, length, dim),
-    }  # fmt: skip
-    x = {k: rng.normal(size=shape).astype(np.float32) for k, shape in shapes.items()}
-    x["delta"] = x["delta"] * 3 - 2
-    x["delta"][0, 0, :6] = [30.0, 20.5, 19.5, -14.0, -25.0, 0.0]  # both softplus branches
-    x["A"] = -np.exp(x["A"]).astype(np.float32) * 4
-    x["z"] *= 6  # silu far into both tails
-    got = _scan_node_session(shapes).run(None, x)[0]
-    t = {k: torch.from_numpy(v) for k, v in x.items()}
-    expected = selective_scan_tokens(
-        t["u"], t["delta"], t["A"].T, t["Bm"], t["Cm"], t["Dskip"], t["z"], delta_softplus=True
-    ).numpy()
+    from fastdp.policy.mamba import MambaBlock
+
+    torch.manual_seed(d_model)
+    block = MambaBlock(d_model).eval()
+    with torch.no_grad():
+        block.dt_proj.bias[:5] = torch.tensor([30.0, 20.5, 19.5, -14.0, -25.0])
+        block.A_log.add_(torch.randn_like(block.A_log))  # trained-looking, not the S4D init
+        block.in_proj.weight.mul_(4.0)
+    x = torch.randn(batch, 8, d_model)
+    with torch.no_grad():
+        expected = block(x).numpy()
+        xz = torch.nn.functional.linear(x, block.in_proj.weight)
+        inputs = {
+            "xz": xz,
+            "conv_t": block.conv1d.weight[:, 0, :].T,
+            "conv_b": block.conv1d.bias,
+            "x_proj": block.x_proj.weight,
+            "dt_proj_t": block.dt_proj.weight.T,
+            "dt_bias": block.dt_proj.bias,
+            "A2": -torch.exp(block.A_log).T * math.log2(math.e),
+            "Dskip": block.D,
+        }
+        inputs = {k: np.ascontiguousarray(v.numpy(), dtype=np.float32) for k, v in inputs.items()}
+        session = _mamba_inner_session({k: v.shape for k, v in inputs.items()})
+        y = session.run(None, inputs)[0]
+        got = torch.nn.functional.linear(torch.from_numpy(y), block.out_proj.weight).numpy()
     assert got.shape == expected.shape
-    np.testing.assert_allclose(got, expected, rtol=2e-5, atol=2e-5 * np.abs(expected).max())
+    np.testing.assert_allclose(got, expected, rtol=1e-4, atol=1e-5 * np.abs(expected).max())
 
 
 def test_fused_scan_needs_a_compiler_and_the_mamba_backbone(tmp_path, monkeypatch):

@@ -1,25 +1,35 @@
-/* fastdp's fused selective scan: one onnxruntime custom op per Mamba block.
+/* fastdp's fused Mamba block: one onnxruntime custom op between in_proj and out_proj.
  *
- * Op "SelectiveScan" in domain "ai.fastdp", float32, batch-major token-major layout:
- *   inputs  u (B, L, D), delta (B, L, D) before softplus (bias included), A (N, D) = -exp(A_log)^T,
- *           Bm (B, L, N), Cm (B, L, N), Dskip (D), z (B, L, D)
- *   output  y (B, L, D) = (sum_n Cm[t, n] h_t[n, :] + Dskip u_t) * silu(z_t)
- *           with h_t = exp(delta_t A) * h_{t-1} + Bm_t delta_t u_t,  h_{-1} = 0,
- *           delta_t = softplus(delta input)        (mamba_ssm.selective_scan_ref's semantics)
+ * Op "MambaInner" in domain "ai.fastdp" (the part of a Mamba block that mamba_ssm's
+ * mamba_inner_fn fuses on GPUs, without the two big projections), float32:
+ *   inputs  xz (B, L, 2D)   in_proj output: u | z
+ *           conv_w (K, D), conv_b (D)            depthwise causal conv, kernel K, transposed
+ *           x_proj (R + 2N, D)                   x_proj weight
+ *           dt_proj_t (R, D), dt_bias (D)        dt_proj weight, transposed, and bias
+ *           A2 (N, D) = -exp(A_log)^T log2(e)    the state matrix in base 2
+ *           Dskip (D)
+ *   output  y (B, L, D), the input of out_proj:
+ *           u = silu(conv(xz[..., :D])),  [dt | B | C] = u x_proj^T,
+ *           delta = softplus(dt dt_proj_t + dt_bias),
+ *           h_t = 2^(delta_t A2) h_{t-1} + B_t delta_t u_t  (h_{-1} = 0),
+ *           y_t = (C_t h_t + Dskip u_t) silu(z_t)       (mamba_ssm.selective_scan_ref's semantics)
  *
- * The state (N x D floats) stays in cache for the whole sequence, and every token is one pass over
- * it; the stock-op graph spends ~30 nodes and ~10 passes over an (L, N, D) tensor on the same work
- * (docs/deployment.md). exp, log and silu are written out branch-free so that the compiler
- * vectorizes the loops over D; they agree with libm to a few float32 ulps.
+ * The stock-op graph spends ~40 nodes and ~10 passes over an (L, N, D) tensor per block on this
+ * (docs/deployment.md); here the state (N x D floats) stays in cache, one pass per token. exp2,
+ * log and silu are written out branch-free so that the compiler vectorizes the loops over D;
+ * they agree with libm to a few float32 ulps.
  *
  * onnxruntime's C API is reached through its function table: we use only entries of its first
- * block (API version 1), which onnxruntime keeps frozen, by their position, and declare an
- * OrtCustomOp of struct version 1, so onnxruntime reads none of the fields later versions added.
+ * block (API version 1), which onnxruntime keeps frozen, by their position.
  */
 #include <stddef.h>
 #include <stdint.h>
 #include <stdlib.h>
 #include <string.h>
+#if defined(__x86_64__) || defined(__i386__)
+#include <immintrin.h>
+#define FLUSH_DENORMALS 1
+#endif
 
 typedef void OrtStatus; /* NULL means success */
 
@@ -73,7 +83,7 @@ typedef struct OrtCustomOp {
 } OrtCustomOp;
 
 #define TENSOR_FLOAT 1 /* ONNX_TENSOR_ELEMENT_DATA_TYPE_FLOAT */
-#define N_INPUTS 7
+#define N_INPUTS 8
 
 typedef OrtStatus *(*CreateDomainFn)(const char *, void **);
 typedef OrtStatus *(*DomainAddFn)(void *, const OrtCustomOp *);
@@ -120,6 +130,23 @@ static inline float exp_f(float x) {
     return p * as_float(((int32_t)k + 127) << 23);
 }
 
+/* 2^x for x <= 0 (the decays): 2^k 2^r with |r| <= 1/2, 2^r = e^(r ln2) from the Taylor series
+   up to (r ln2)^7 (relative error < 1e-8); x is clamped at -126, where 2^k stays normal. */
+static inline float exp2_neg_f(float x) {
+    x = x < -126.0f ? -126.0f : x;
+    float k = __builtin_floorf(x + 0.5f);
+    float r = (x - k) * 0.693147181f;
+    float p = 1.0f / 5040.0f;
+    p = p * r + 1.0f / 720.0f;
+    p = p * r + 1.0f / 120.0f;
+    p = p * r + 1.0f / 24.0f;
+    p = p * r + 1.0f / 6.0f;
+    p = p * r + 0.5f;
+    p = p * r + 1.0f;
+    p = p * r + 1.0f;
+    return p * as_float(((int32_t)k + 127) << 23);
+}
+
 /* log y for normal y >= 1: y = m 2^e with m in [sqrt(1/2), sqrt(2)), and
    log m = 2 atanh(s), s = (m - 1) / (m + 1), |s| < 0.172, from the series up to s^9. */
 static inline float log_f(float y) {
@@ -150,50 +177,90 @@ static inline float softplus_f(float x) {
 
 static inline float silu_f(float x) { return x / (1.0f + exp_f(-x)); }
 
-/* ---- the scan --------------------------------------------------------------------------------- */
+/* ---- the block ------------------------------------------------------------------------------ */
 
 enum { BLOCK = 16 }; /* channels per register block: one AVX-512 vector */
 
-/* channels [d0, d0 + width) of token t: the state update of every n, then the output */
+typedef struct Shape {
+    int64_t batch, length, dim, kernel, n_state, rank, proj; /* proj = rank + 2 n_state */
+} Shape;
+
+/* channels [0, width) of one token: every state's update, then the output accumulator */
 static inline void scan_block(int64_t width, int64_t dim, int64_t n_state, const float *delta,
-                              const float *drive, const float *A, const float *bt, const float *ct,
+                              const float *drive, const float *A2, const float *bt, const float *ct,
                               float *restrict h, float *restrict acc) {
     for (int64_t n = 0; n < n_state; ++n) {
         const float bn = bt[n], cn = ct[n];
-        const float *restrict an = A + n * dim;
+        const float *restrict an = A2 + n * dim;
         float *restrict hn = h + n * dim;
         for (int64_t j = 0; j < width; ++j) {
-            float state = exp_f(delta[j] * an[j]) * hn[j] + bn * drive[j];
+            float state = exp2_neg_f(delta[j] * an[j]) * hn[j] + bn * drive[j];
             hn[j] = state;
             acc[j] += cn * state;
         }
     }
 }
 
-static void selective_scan(int64_t batch, int64_t length, int64_t dim, int64_t n_state,
-                           const float *u, const float *delta_in, const float *A, const float *Bm,
-                           const float *Cm, const float *Dskip, const float *z, float *y,
-                           float *restrict h, float *restrict delta, float *restrict drive,
-                           float *restrict acc) {
-    for (int64_t b = 0; b < batch; ++b) {
-        memset(h, 0, sizeof(float) * (size_t)(n_state * dim));
-        for (int64_t t = 0; t < length; ++t) {
-            int64_t row = (b * length + t) * dim, srow = (b * length + t) * n_state;
-            const float *ut = u + row, *dt = delta_in + row, *zt = z + row;
-            for (int64_t d = 0; d < dim; ++d) {
-                delta[d] = softplus_f(dt[d]);
+/* sum_d a[d] b[d] in BLOCK partial sums (vectorized), then their total */
+static inline float dot(int64_t n, const float *restrict a, const float *restrict b) {
+    float partial[BLOCK] = {0};
+    int64_t i = 0;
+    for (; i + BLOCK <= n; i += BLOCK)
+        for (int64_t j = 0; j < BLOCK; ++j) partial[j] += a[i + j] * b[i + j];
+    float total = 0.0f;
+    for (; i < n; ++i) total += a[i] * b[i];
+    for (int64_t j = 0; j < BLOCK; ++j) total += partial[j];
+    return total;
+}
+
+/* scratch: u (L D), xdbl (L proj), h (N D), delta, drive, acc (D each) */
+static size_t scratch_floats(const Shape *s) {
+    return (size_t)(s->length * s->dim + s->length * s->proj + s->n_state * s->dim + 3 * s->dim);
+}
+
+static void mamba_inner(const Shape *s, const float *xz, const float *conv_w, const float *conv_b,
+                        const float *x_proj, const float *dt_proj_t, const float *dt_bias,
+                        const float *A2, const float *Dskip, float *y, float *scratch) {
+    const int64_t L = s->length, D = s->dim, K = s->kernel, N = s->n_state, P = s->proj;
+    float *restrict u = scratch, *restrict xdbl = u + L * D, *restrict h = xdbl + L * P;
+    float *restrict delta = h + N * D, *restrict drive = delta + D, *restrict acc = drive + D;
+    for (int64_t b = 0; b < s->batch; ++b) {
+        const float *xzb = xz + b * L * 2 * D;
+        float *yb = y + b * L * D;
+        for (int64_t t = 0; t < L; ++t) { /* causal depthwise conv + silu, x_proj */
+            float *restrict ut = u + t * D, *restrict xt = xdbl + t * P;
+            for (int64_t d = 0; d < D; ++d) ut[d] = conv_b[d];
+            for (int64_t j = 0; j < K; ++j) {
+                int64_t src = t - (K - 1) + j;
+                if (src < 0) continue;
+                const float *restrict w = conv_w + j * D, *restrict x = xzb + src * 2 * D;
+                for (int64_t d = 0; d < D; ++d) ut[d] += w[d] * x[d];
+            }
+            for (int64_t d = 0; d < D; ++d) ut[d] = silu_f(ut[d]);
+            for (int64_t p = 0; p < P; ++p) xt[p] = dot(D, ut, x_proj + p * D);
+        }
+        memset(h, 0, sizeof(float) * (size_t)(N * D));
+        for (int64_t t = 0; t < L; ++t) {
+            const float *ut = u + t * D, *xt = xdbl + t * P, *zt = xzb + t * 2 * D + D;
+            for (int64_t d = 0; d < D; ++d) delta[d] = dt_bias[d];
+            for (int64_t r = 0; r < s->rank; ++r) {
+                const float xr = xt[r];
+                const float *restrict w = dt_proj_t + r * D;
+                for (int64_t d = 0; d < D; ++d) delta[d] += xr * w[d];
+            }
+            for (int64_t d = 0; d < D; ++d) {
+                delta[d] = softplus_f(delta[d]);
                 drive[d] = delta[d] * ut[d];
                 acc[d] = Dskip[d] * ut[d];
             }
+            const float *bt = xt + s->rank, *ct = bt + N;
             int64_t d0 = 0;
-            for (; d0 + BLOCK <= dim; d0 += BLOCK) /* fixed width: the block stays in registers */
-                scan_block(BLOCK, dim, n_state, delta + d0, drive + d0, A + d0, Bm + srow,
-                           Cm + srow, h + d0, acc + d0);
-            if (d0 < dim)
-                scan_block(dim - d0, dim, n_state, delta + d0, drive + d0, A + d0, Bm + srow,
-                           Cm + srow, h + d0, acc + d0);
-            float *yt = y + row;
-            for (int64_t d = 0; d < dim; ++d) yt[d] = acc[d] * silu_f(zt[d]);
+            for (; d0 + BLOCK <= D; d0 += BLOCK) /* fixed width: the block stays in registers */
+                scan_block(BLOCK, D, N, delta + d0, drive + d0, A2 + d0, bt, ct, h + d0, acc + d0);
+            if (d0 < D)
+                scan_block(D - d0, D, N, delta + d0, drive + d0, A2 + d0, bt, ct, h + d0, acc + d0);
+            float *yt = yb + t * D;
+            for (int64_t d = 0; d < D; ++d) yt[d] = acc[d] * silu_f(zt[d]);
         }
     }
 }
@@ -201,7 +268,7 @@ static void selective_scan(int64_t batch, int64_t length, int64_t dim, int64_t n
 /* ---- onnxruntime glue ------------------------------------------------------------------------- */
 
 typedef struct Kernel {
-    float *scratch; /* h (N D), delta, drive, acc (D each) */
+    float *scratch; /* see scratch_floats */
     size_t capacity;
 } Kernel;
 
@@ -219,31 +286,40 @@ static void kernel_compute(void *kernel_ptr, void *context) {
     Kernel *kernel = (Kernel *)kernel_ptr;
     const void *inputs[N_INPUTS];
     const float *data[N_INPUTS];
-    int64_t dims[N_INPUTS][4];
     for (size_t i = 0; i < N_INPUTS; ++i) {
         void *ptr = NULL;
         if (((GetInputFn)ort[API_KERNEL_CONTEXT_GET_INPUT])(context, i, &inputs[i])) return;
         if (((MutableDataFn)ort[API_GET_TENSOR_MUTABLE_DATA])((void *)inputs[i], &ptr)) return;
         data[i] = (const float *)ptr;
     }
-    /* shapes: u, delta, z (B, L, D); A (N, D); Bm, Cm (B, L, N); Dskip (D) */
-    if (tensor_dims(inputs[0], dims[0], 4) != 3 || tensor_dims(inputs[2], dims[2], 4) != 2) return;
-    int64_t batch = dims[0][0], length = dims[0][1], dim = dims[0][2], n_state = dims[2][0];
-    if (dims[2][1] != dim) return;
-    size_t need = (size_t)(n_state * dim + 3 * dim);
+    int64_t xz[4], conv[4], proj[4], A[4];
+    if (tensor_dims(inputs[0], xz, 4) != 3 || tensor_dims(inputs[1], conv, 4) != 2 ||
+        tensor_dims(inputs[3], proj, 4) != 2 || tensor_dims(inputs[6], A, 4) != 2)
+        return;
+    Shape s = {xz[0], xz[1], xz[2] / 2, conv[0], A[0], proj[0] - 2 * A[0], proj[0]};
+    if (conv[1] != s.dim || proj[1] != s.dim || A[1] != s.dim || s.rank < 1) return;
+    size_t need = scratch_floats(&s);
     if (need > kernel->capacity) {
         float *grown = (float *)realloc(kernel->scratch, need * sizeof(float));
         if (!grown) return;
         kernel->scratch = grown;
         kernel->capacity = need;
     }
+    int64_t out_dims[3] = {s.batch, s.length, s.dim};
     void *output = NULL, *out_ptr = NULL;
-    if (((GetOutputFn)ort[API_KERNEL_CONTEXT_GET_OUTPUT])(context, 0, dims[0], 3, &output)) return;
+    if (((GetOutputFn)ort[API_KERNEL_CONTEXT_GET_OUTPUT])(context, 0, out_dims, 3, &output)) return;
     if (((MutableDataFn)ort[API_GET_TENSOR_MUTABLE_DATA])(output, &out_ptr)) return;
-    float *h = kernel->scratch;
-    selective_scan(batch, length, dim, n_state, data[0], data[1], data[2], data[3], data[4],
-                   data[5], data[6], (float *)out_ptr, h, h + n_state * dim,
-                   h + n_state * dim + dim, h + n_state * dim + 2 * dim);
+#ifdef FLUSH_DENORMALS
+    /* subnormal floats (below 1.2e-38) as zero while the kernel runs: on x86 they make the
+       vector exp/silu several times slower; the caller's mode is restored after */
+    const unsigned int mode = _mm_getcsr();
+    _mm_setcsr(mode | 0x8040); /* FTZ | DAZ */
+#endif
+    mamba_inner(&s, data[0], data[1], data[2], data[3], data[4], data[5], data[6], data[7],
+                (float *)out_ptr, kernel->scratch);
+#ifdef FLUSH_DENORMALS
+    _mm_setcsr(mode);
+#endif
 }
 
 static void *create_kernel(const OrtCustomOp *op, const void *api, const void *info) {
@@ -257,7 +333,7 @@ static void kernel_destroy(void *kernel_ptr) {
     free(kernel);
 }
 
-static const char *op_name(const OrtCustomOp *op) { (void)op; return "SelectiveScan"; }
+static const char *op_name(const OrtCustomOp *op) { (void)op; return "MambaInner"; }
 static const char *op_provider(const OrtCustomOp *op) { (void)op; return "CPUExecutionProvider"; }
 static int float_type(const OrtCustomOp *op, size_t i) { (void)op, (void)i; return TENSOR_FLOAT; }
 static size_t n_inputs(const OrtCustomOp *op) { (void)op; return N_INPUTS; }

@@ -1,7 +1,8 @@
-"""The fused selective-scan custom op for onnxruntime (`scan_op.c`), built on first use.
+"""The fused Mamba-block custom op for onnxruntime (`scan_op.c`), built on first use.
 
-`fastdp export --fused-scan` writes graphs whose Mamba blocks call one `ai.fastdp::SelectiveScan`
-node each instead of ~30 stock nodes (docs/deployment.md). onnxruntime runs such a graph once the
+`fastdp export --fused-scan` writes graphs whose Mamba blocks call one `ai.fastdp::MambaInner`
+node each (causal conv, x/dt projections, selective scan, gate: everything between in_proj and
+out_proj) instead of ~40 stock nodes (docs/deployment.md). onnxruntime runs such a graph once the
 op's shared library is registered with the session: `library_path()` compiles `scan_op.c` with the
 system C compiler (`$CC`, else `cc`) into the cache directory, once per source, compiler and
 machine, and returns the library's path. Standard library only: importing this does not import
@@ -21,13 +22,13 @@ from pathlib import Path
 from fastdp.errors import FastDPError
 
 DOMAIN = "ai.fastdp"
-OP_TYPE = "SelectiveScan"
+OP_TYPE = "MambaInner"
 SOURCE = Path(__file__).with_name("scan_op.c")
 # -fno-trapping-math lets gcc vectorize the branch-free exp/log; -march=native because the library
-# is built on the machine that runs it
+# is built on the machine that runs it; on x86, full-width AVX-512 where the CPU has it
 CFLAGS = (
-    "-O3", "-march=native", "-mprefer-vector-width=512", "-fno-math-errno", "-fno-trapping-math",
-    "-fPIC", "-shared",
+    "-O3", "-march=native", "-fno-math-errno", "-fno-trapping-math", "-fPIC", "-shared",
+    *(("-mprefer-vector-width=512",) if platform.machine() in ("x86_64", "AMD64") else ()),
 )  # fmt: skip
 
 

@@ -41,6 +41,7 @@ from torch import nn
 
 import fastdp
 from fastdp.errors import FastDPError
+from fastdp.policy.mamba import causal_depthwise_conv
 from fastdp.policy.scan import selective_scan_tokens
 
 MIN_OPSET = 17  # LayerNormalization
@@ -89,21 +90,31 @@ def _causal_conv_band(conv: nn.Conv1d, length: int) -> torch.Tensor:
     return band
 
 
-class _FusedScan(torch.autograd.Function):
-    """(scan + D u) * silu(z) of one Mamba block: a single `ai.fastdp::SelectiveScan` node when
-    traced for ONNX (the custom op of fastdp/deploy/scan_op.c), the same computation otherwise.
-    Inputs: u, delta before softplus, z (B, L, d_inner); A_t (N, d_inner); B, C (B, L, N); D."""
+class _FusedMambaInner(torch.autograd.Function):
+    """A Mamba block between in_proj and out_proj (causal conv, x and dt projections, selective
+    scan, gate) as one `ai.fastdp::MambaInner` node when traced for ONNX (the custom op of
+    fastdp/deploy/scan_op.c); the same computation in PyTorch otherwise. Inputs: xz (B, L, 2D);
+    conv_t (K, D), conv_b (D); x_proj (R + 2N, D); dt_proj_t (R, D), dt_bias (D);
+    A2 = A^T log2(e) (N, D); D (D)."""
 
     @staticmethod
-    def forward(ctx, u, delta, A_t, B, C, D, z):
-        return selective_scan_tokens(u, delta, A_t.T, B, C, D, z, delta_softplus=True)
+    def forward(ctx, xz, conv_t, conv_b, x_proj, dt_proj_t, dt_bias, A2, D):
+        u, z = xz.split(D.shape[0], dim=-1)
+        u = F.silu(causal_depthwise_conv(u, conv_t.T.unsqueeze(1), conv_b))
+        n_state = A2.shape[0]
+        dt, B, C = (u @ x_proj.T).split([dt_proj_t.shape[0], n_state, n_state], dim=-1)
+        A = (A2 / math.log2(math.e)).T
+        return selective_scan_tokens(
+            u, dt @ dt_proj_t + dt_bias, A, B, C, D, z, delta_softplus=True
+        )
 
     @staticmethod
-    def symbolic(g, u, delta, A_t, B, C, D, z):
+    def symbolic(g, xz, conv_t, conv_b, x_proj, dt_proj_t, dt_bias, A2, D):
         from fastdp.deploy.scan_op import DOMAIN, OP_TYPE
 
-        out = g.op(f"{DOMAIN}::{OP_TYPE}", u, delta, A_t, B, C, D, z)
-        out.setType(u.type())
+        out = g.op(f"{DOMAIN}::{OP_TYPE}", xz, conv_t, conv_b, x_proj, dt_proj_t, dt_bias, A2, D)
+        sizes = xz.type().varyingSizes()  # (B, L, 2D) -> (B, L, D)
+        out.setType(xz.type().with_sizes([*sizes[:-1], D.type().varyingSizes()[0]]))
         return out
 
 
@@ -149,6 +160,16 @@ class _MambaDenoiser(nn.Module):
             self.register_buffer(f"conv_band_{i}", _causal_conv_band(layer.mixer.conv1d, horizon))
             A_t = -torch.exp(layer.mixer.A_log.detach()).T.contiguous()  # (N, d_inner)
             self.register_buffer(f"A_t_{i}", A_t)
+            if fused_scan:  # the custom op's layouts (see _FusedMambaInner)
+                mixer = layer.mixer
+                fused = {
+                    "conv_t": mixer.conv1d.weight[:, 0, :].T,
+                    "x_proj": mixer.x_proj.weight,
+                    "dt_proj_t": mixer.dt_proj.weight.T,
+                    "A2": A_t * math.log2(math.e),
+                }
+                for name, value in fused.items():
+                    self.register_buffer(f"{name}_{i}", value.detach().contiguous())
 
     def prepare(self, cond: torch.Tensor) -> list[torch.Tensor]:
         """cond (B, G) -> FiLM of every (step, layer, scale|bias), each (B, 1, H)."""
@@ -177,6 +198,14 @@ class _MambaDenoiser(nn.Module):
     def _mixer(self, i: int, mixer, x: torch.Tensor) -> torch.Tensor:
         """MambaBlock.forward for (B, L, d_model), written for ONNX Runtime."""
         d_inner, d_state = mixer.d_inner, mixer.d_state
+        if self.fused_scan:
+            xz = F.linear(x, mixer.in_proj.weight)  # (B, L, 2 d_inner)
+            y = _FusedMambaInner.apply(
+                xz, getattr(self, f"conv_t_{i}"), mixer.conv1d.bias, getattr(self, f"x_proj_{i}"),
+                getattr(self, f"dt_proj_t_{i}"), mixer.dt_proj.bias, getattr(self, f"A2_{i}"),
+                mixer.D,
+            )  # fmt: skip
+            return F.linear(y, mixer.out_proj.weight)
         u, z = F.linear(x, mixer.in_proj.weight).split(d_inner, dim=-1)  # (B, L, d_inner)
         band = getattr(self, f"conv_band_{i}")  # (L, L, d_inner)
         u = (u.unsqueeze(1) * band).sum(2) + mixer.conv1d.bias  # causal depthwise conv
@@ -184,11 +213,7 @@ class _MambaDenoiser(nn.Module):
         dt, B, C = F.linear(u, mixer.x_proj.weight).split(
             [mixer.dt_rank, d_state, d_state], dim=-1
         )  # (B, L, R), (B, L, N), (B, L, N)
-        delta = F.linear(dt, mixer.dt_proj.weight, mixer.dt_proj.bias)  # before softplus
-        if self.fused_scan:
-            y = _FusedScan.apply(u, delta, getattr(self, f"A_t_{i}"), B, C, mixer.D, z)
-            return F.linear(y, mixer.out_proj.weight)
-        delta = softplus_exp_log(delta)
+        delta = softplus_exp_log(F.linear(dt, mixer.dt_proj.weight, mixer.dt_proj.bias))
         decay = torch.exp(delta.unsqueeze(2) * getattr(self, f"A_t_{i}"))  # (B, L, N, d_inner)
         drive = B.unsqueeze(-1) * (delta * u).unsqueeze(2)  # (B, L, N, d_inner)
         decays, drives = decay.split(1, dim=1), drive.split(1, dim=1)  # L x (B, 1, N, d_inner)
@@ -338,7 +363,7 @@ def export_policy(
 
     num_steps / warmup_steps: DDIM steps of cold / warm chunks (default: the policy config's);
     warmup: export the warm graph (default: config.warmup); verify: compare with predict_action;
-    fused_scan: one `ai.fastdp::SelectiveScan` custom-op node per Mamba block (fastdp.deploy
+    fused_scan: one `ai.fastdp::MambaInner` custom-op node per Mamba block (fastdp.deploy
     builds its library with the system C compiler when the graph is loaded).
     """
     import onnx
