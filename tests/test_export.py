@@ -376,17 +376,17 @@ def test_cli_user_errors_exit_2(tmp_path, monkeypatch, capsys):
         OnnxPolicy(not_onnx, cache_dir=None)
 
 
-def _mamba_inner_session(shapes: dict[str, tuple[int, ...]]):
-    """An onnxruntime session of one ai.fastdp::MambaInner node (library built on demand)."""
+def _custom_op_session(op_type: str, shapes: dict[str, tuple[int, ...]]):
+    """An onnxruntime session of one fastdp custom-op node (library built on demand)."""
     import onnxruntime as ort
     from onnx import TensorProto, helper
 
-    from fastdp.deploy.scan_op import DOMAIN, OP_TYPE, library_path
+    from fastdp.deploy.scan_op import DOMAIN, library_path
 
     names = list(shapes)
     graph = helper.make_graph(
-        [helper.make_node(OP_TYPE, names, ["y"], domain=DOMAIN)],
-        "mamba_inner",
+        [helper.make_node(op_type, names, ["y"], domain=DOMAIN)],
+        op_type,
         [helper.make_tensor_value_info(n, TensorProto.FLOAT, shapes[n]) for n in names],
         [helper.make_tensor_value_info("y", TensorProto.FLOAT, None)],
     )
@@ -429,11 +429,35 @@ def test_fused_mamba_op_equals_the_mamba_block(batch, d_model):
             "Dskip": block.D,
         }
         inputs = {k: np.ascontiguousarray(v.numpy(), dtype=np.float32) for k, v in inputs.items()}
-        session = _mamba_inner_session({k: v.shape for k, v in inputs.items()})
+        session = _custom_op_session("MambaInner", {k: v.shape for k, v in inputs.items()})
         y = session.run(None, inputs)[0]
         got = torch.nn.functional.linear(torch.from_numpy(y), block.out_proj.weight).numpy()
     assert got.shape == expected.shape
     np.testing.assert_allclose(got, expected, rtol=1e-4, atol=1e-5 * np.abs(expected).max())
+
+
+@pytest.mark.parametrize("channels", [64, 20])  # 20: not a full block
+def test_fused_point_norm_ops_equal_layer_norm_relu_and_max(channels):
+    rng = np.random.default_rng(channels)
+    x = rng.normal(size=(2, 50, channels)).astype(np.float32) * 3 + 1
+    params = {
+        "bias": rng.normal(size=channels),
+        "gamma": rng.normal(size=channels),  # negative scales too: max and relu do not commute
+        "beta": rng.normal(size=channels),
+        "eps": np.array([1e-5]),
+    }
+    params = {k: v.astype(np.float32) for k, v in params.items()}
+    t = {k: torch.from_numpy(v) for k, v in {"x": x, **params}.items()}
+    normed = torch.nn.functional.layer_norm(
+        t["x"] + t["bias"], (channels,), t["gamma"], t["beta"], 1e-5
+    )
+    rows = x.reshape(-1, channels)
+    shapes = {"x": rows.shape, **{k: v.shape for k, v in params.items()}}
+    got = _custom_op_session("PointNormRelu", shapes).run(None, {"x": rows, **params})[0]
+    np.testing.assert_allclose(got, torch.relu(normed).reshape(-1, channels).numpy(), atol=2e-5)
+    shapes["x"] = x.shape
+    got = _custom_op_session("PointNormMaxRelu", shapes).run(None, {"x": x, **params})[0]
+    np.testing.assert_allclose(got, torch.relu(normed.amax(dim=1)).numpy(), atol=2e-5)
 
 
 def test_fused_scan_needs_a_compiler_and_the_mamba_backbone(tmp_path, monkeypatch):

@@ -83,7 +83,6 @@ typedef struct OrtCustomOp {
 } OrtCustomOp;
 
 #define TENSOR_FLOAT 1 /* ONNX_TENSOR_ELEMENT_DATA_TYPE_FLOAT */
-#define N_INPUTS 8
 
 typedef OrtStatus *(*CreateDomainFn)(const char *, void **);
 typedef OrtStatus *(*DomainAddFn)(void *, const OrtCustomOp *);
@@ -265,12 +264,45 @@ static void mamba_inner(const Shape *s, const float *xz, const float *conv_w, co
     }
 }
 
+/* out = LayerNorm(x + bias) of one row of C: partial sums in BLOCK lanes (vectorized) */
+static inline void bias_layer_norm(int64_t C, const float *restrict x, const float *restrict bias,
+                                   const float *restrict gamma, const float *restrict beta,
+                                   float eps, float *restrict out) {
+    float partial[BLOCK] = {0}, total = 0.0f;
+    int64_t c = 0;
+    for (; c + BLOCK <= C; c += BLOCK)
+        for (int64_t j = 0; j < BLOCK; ++j) partial[j] += (out[c + j] = x[c + j] + bias[c + j]);
+    for (; c < C; ++c) total += (out[c] = x[c] + bias[c]);
+    for (int64_t j = 0; j < BLOCK; ++j) total += partial[j];
+    const float mean = total / (float)C;
+    float squares[BLOCK] = {0}, square_total = 0.0f;
+    for (c = 0; c + BLOCK <= C; c += BLOCK)
+        for (int64_t j = 0; j < BLOCK; ++j) {
+            const float v = out[c + j] - mean;
+            squares[j] += v * v;
+        }
+    for (; c < C; ++c) square_total += (out[c] - mean) * (out[c] - mean);
+    for (int64_t j = 0; j < BLOCK; ++j) square_total += squares[j];
+    const float inv = 1.0f / __builtin_sqrtf(square_total / (float)C + eps);
+    for (c = 0; c < C; ++c) out[c] = (out[c] - mean) * inv * gamma[c] + beta[c];
+}
+
 /* ---- onnxruntime glue ------------------------------------------------------------------------- */
 
 typedef struct Kernel {
-    float *scratch; /* see scratch_floats */
+    float *scratch;
     size_t capacity;
 } Kernel;
+
+static float *scratch(Kernel *kernel, size_t floats) {
+    if (floats > kernel->capacity) {
+        float *grown = (float *)realloc(kernel->scratch, floats * sizeof(float));
+        if (!grown) return NULL;
+        kernel->scratch = grown;
+        kernel->capacity = floats;
+    }
+    return kernel->scratch;
+}
 
 static int tensor_dims(const void *value, int64_t *dims, size_t max_dims) {
     void *info = NULL;
@@ -282,44 +314,100 @@ static int tensor_dims(const void *value, int64_t *dims, size_t max_dims) {
     return ok ? (int)count : -1;
 }
 
-static void kernel_compute(void *kernel_ptr, void *context) {
-    Kernel *kernel = (Kernel *)kernel_ptr;
-    const void *inputs[N_INPUTS];
-    const float *data[N_INPUTS];
-    for (size_t i = 0; i < N_INPUTS; ++i) {
+#define MAX_INPUTS 8
+#define MAX_DIMS 4
+
+typedef struct Inputs {
+    const float *data[MAX_INPUTS];
+    int64_t dims[MAX_INPUTS][MAX_DIMS];
+    int rank[MAX_INPUTS];
+} Inputs;
+
+static int read_inputs(void *context, size_t count, Inputs *in) {
+    for (size_t i = 0; i < count; ++i) {
+        const void *value = NULL;
         void *ptr = NULL;
-        if (((GetInputFn)ort[API_KERNEL_CONTEXT_GET_INPUT])(context, i, &inputs[i])) return;
-        if (((MutableDataFn)ort[API_GET_TENSOR_MUTABLE_DATA])((void *)inputs[i], &ptr)) return;
-        data[i] = (const float *)ptr;
+        if (((GetInputFn)ort[API_KERNEL_CONTEXT_GET_INPUT])(context, i, &value)) return 0;
+        if (((MutableDataFn)ort[API_GET_TENSOR_MUTABLE_DATA])((void *)value, &ptr)) return 0;
+        in->data[i] = (const float *)ptr;
+        in->rank[i] = tensor_dims(value, in->dims[i], MAX_DIMS);
+        if (in->rank[i] < 0) return 0;
     }
-    int64_t xz[4], conv[4], proj[4], A[4];
-    if (tensor_dims(inputs[0], xz, 4) != 3 || tensor_dims(inputs[1], conv, 4) != 2 ||
-        tensor_dims(inputs[3], proj, 4) != 2 || tensor_dims(inputs[6], A, 4) != 2)
-        return;
+    return 1;
+}
+
+static float *output(void *context, const int64_t *dims, size_t rank) {
+    void *value = NULL, *ptr = NULL;
+    if (((GetOutputFn)ort[API_KERNEL_CONTEXT_GET_OUTPUT])(context, 0, dims, rank, &value)) return NULL;
+    if (((MutableDataFn)ort[API_GET_TENSOR_MUTABLE_DATA])(value, &ptr)) return NULL;
+    return (float *)ptr;
+}
+
+/* every op: subnormal floats (below 1.2e-38) as zero while it runs, since on x86 they make the
+   vector exp/silu several times slower; the caller's mode is restored after */
+#ifdef FLUSH_DENORMALS
+#define FLUSHED(call)                                                                              \
+    do {                                                                                           \
+        const unsigned int mode = _mm_getcsr();                                                    \
+        _mm_setcsr(mode | 0x8040); /* FTZ | DAZ */                                                 \
+        call;                                                                                      \
+        _mm_setcsr(mode);                                                                          \
+    } while (0)
+#else
+#define FLUSHED(call) call
+#endif
+
+static void mamba_inner_compute(void *kernel_ptr, void *context) {
+    Inputs in;
+    if (!read_inputs(context, 8, &in)) return;
+    const int64_t *xz = in.dims[0], *conv = in.dims[1], *proj = in.dims[3], *A = in.dims[6];
+    if (in.rank[0] != 3 || in.rank[1] != 2 || in.rank[3] != 2 || in.rank[6] != 2) return;
     Shape s = {xz[0], xz[1], xz[2] / 2, conv[0], A[0], proj[0] - 2 * A[0], proj[0]};
     if (conv[1] != s.dim || proj[1] != s.dim || A[1] != s.dim || s.rank < 1) return;
-    size_t need = scratch_floats(&s);
-    if (need > kernel->capacity) {
-        float *grown = (float *)realloc(kernel->scratch, need * sizeof(float));
-        if (!grown) return;
-        kernel->scratch = grown;
-        kernel->capacity = need;
-    }
+    float *work = scratch((Kernel *)kernel_ptr, scratch_floats(&s));
     int64_t out_dims[3] = {s.batch, s.length, s.dim};
-    void *output = NULL, *out_ptr = NULL;
-    if (((GetOutputFn)ort[API_KERNEL_CONTEXT_GET_OUTPUT])(context, 0, out_dims, 3, &output)) return;
-    if (((MutableDataFn)ort[API_GET_TENSOR_MUTABLE_DATA])(output, &out_ptr)) return;
-#ifdef FLUSH_DENORMALS
-    /* subnormal floats (below 1.2e-38) as zero while the kernel runs: on x86 they make the
-       vector exp/silu several times slower; the caller's mode is restored after */
-    const unsigned int mode = _mm_getcsr();
-    _mm_setcsr(mode | 0x8040); /* FTZ | DAZ */
-#endif
-    mamba_inner(&s, data[0], data[1], data[2], data[3], data[4], data[5], data[6], data[7],
-                (float *)out_ptr, kernel->scratch);
-#ifdef FLUSH_DENORMALS
-    _mm_setcsr(mode);
-#endif
+    float *y = output(context, out_dims, 3);
+    if (!work || !y) return;
+    FLUSHED(mamba_inner(&s, in.data[0], in.data[1], in.data[2], in.data[3], in.data[4],
+                        in.data[5], in.data[6], in.data[7], y, work));
+}
+
+/* PointNormRelu: x (M, C), bias, gamma, beta (C), eps (1) -> relu(LayerNorm(x + bias)) (M, C) */
+static void point_norm_relu_compute(void *kernel_ptr, void *context) {
+    (void)kernel_ptr;
+    Inputs in;
+    if (!read_inputs(context, 5, &in) || in.rank[0] != 2) return;
+    const int64_t rows = in.dims[0][0], C = in.dims[0][1];
+    float *y = output(context, in.dims[0], 2);
+    if (!y) return;
+    const float eps = in.data[4][0];
+    for (int64_t r = 0; r < rows; ++r) {
+        float *out = y + r * C;
+        bias_layer_norm(C, in.data[0] + r * C, in.data[1], in.data[2], in.data[3], eps, out);
+        for (int64_t c = 0; c < C; ++c) out[c] = out[c] > 0.0f ? out[c] : 0.0f;
+    }
+}
+
+/* PointNormMaxRelu: x (F, P, C), bias, gamma, beta (C), eps (1)
+   -> relu(max over the P points of LayerNorm(x + bias)) (F, C): DP3's last layer and pooling */
+static void point_norm_max_relu_compute(void *kernel_ptr, void *context) {
+    Inputs in;
+    if (!read_inputs(context, 5, &in) || in.rank[0] != 3) return;
+    const int64_t frames = in.dims[0][0], points = in.dims[0][1], C = in.dims[0][2];
+    const int64_t out_dims[2] = {frames, C};
+    float *y = output(context, out_dims, 2), *row = scratch((Kernel *)kernel_ptr, (size_t)C);
+    if (!y || !row) return;
+    const float eps = in.data[4][0];
+    for (int64_t f = 0; f < frames; ++f) {
+        float *out = y + f * C;
+        for (int64_t p = 0; p < points; ++p) {
+            bias_layer_norm(C, in.data[0] + (f * points + p) * C, in.data[1], in.data[2],
+                            in.data[3], eps, p == 0 ? out : row);
+            if (p > 0)
+                for (int64_t c = 0; c < C; ++c) out[c] = row[c] > out[c] ? row[c] : out[c];
+        }
+        for (int64_t c = 0; c < C; ++c) out[c] = out[c] > 0.0f ? out[c] : 0.0f;
+    }
 }
 
 static void *create_kernel(const OrtCustomOp *op, const void *api, const void *info) {
@@ -333,24 +421,34 @@ static void kernel_destroy(void *kernel_ptr) {
     free(kernel);
 }
 
-static const char *op_name(const OrtCustomOp *op) { (void)op; return "MambaInner"; }
+/* an op: the OrtCustomOp onnxruntime sees, then what its callbacks look up */
+typedef struct FastdpOp {
+    OrtCustomOp base; /* first: onnxruntime's op pointer is the FastdpOp's */
+    const char *name;
+    size_t n_inputs;
+} FastdpOp;
+
+static const char *op_name(const OrtCustomOp *op) { return ((const FastdpOp *)op)->name; }
+static size_t n_inputs(const OrtCustomOp *op) { return ((const FastdpOp *)op)->n_inputs; }
 static const char *op_provider(const OrtCustomOp *op) { (void)op; return "CPUExecutionProvider"; }
 static int float_type(const OrtCustomOp *op, size_t i) { (void)op, (void)i; return TENSOR_FLOAT; }
-static size_t n_inputs(const OrtCustomOp *op) { (void)op; return N_INPUTS; }
 static size_t n_outputs(const OrtCustomOp *op) { (void)op; return 1; }
-
 static int zero(const OrtCustomOp *op, size_t i) { (void)op, (void)i; return 0; } /* required, default memory */
 static int one(const OrtCustomOp *op) { (void)op; return 1; }
 static int last_version(const OrtCustomOp *op) { (void)op; return 0x7fffffff; }
 static size_t no_pairs(int **in, int **out) { *in = NULL, *out = NULL; return 0; }
 static void release_pairs(int *in, int *out) { (void)in, (void)out; }
 
-static const OrtCustomOp scan_op = {
-    1, create_kernel, op_name, op_provider, float_type, n_inputs,
-    float_type, n_outputs, kernel_compute, kernel_destroy,
-    zero, zero, zero, one, one, one, one,
-    NULL, NULL, NULL,
-    one, last_version, no_pairs, release_pairs, no_pairs, release_pairs,
+#define FASTDP_OP(op_name_, inputs_, compute_)                                                     \
+    {{1, create_kernel, op_name, op_provider, float_type, n_inputs, float_type, n_outputs,         \
+      compute_, kernel_destroy, zero, zero, zero, one, one, one, one, NULL, NULL, NULL, one,       \
+      last_version, no_pairs, release_pairs, no_pairs, release_pairs},                             \
+     op_name_, inputs_}
+
+static const FastdpOp ops[] = {
+    FASTDP_OP("MambaInner", 8, mamba_inner_compute),
+    FASTDP_OP("PointNormRelu", 5, point_norm_relu_compute),
+    FASTDP_OP("PointNormMaxRelu", 5, point_norm_max_relu_compute),
 };
 
 /* the entry point onnxruntime calls from SessionOptions.register_custom_ops_library */
@@ -359,7 +457,8 @@ __attribute__((visibility("default"))) OrtStatus *RegisterCustomOps(void *option
     ort = base->GetApi(1);
     void *domain = NULL;
     OrtStatus *status = ((CreateDomainFn)ort[API_CREATE_CUSTOM_OP_DOMAIN])("ai.fastdp", &domain);
-    if (!status) status = ((DomainAddFn)ort[API_CUSTOM_OP_DOMAIN_ADD])(domain, &scan_op);
+    for (size_t i = 0; !status && i < sizeof ops / sizeof ops[0]; ++i)
+        status = ((DomainAddFn)ort[API_CUSTOM_OP_DOMAIN_ADD])(domain, &ops[i].base);
     if (!status) status = ((AddDomainFn)ort[API_ADD_CUSTOM_OP_DOMAIN])(options, domain);
     return status;
 }

@@ -58,7 +58,11 @@ def library_path(cache_dir: str | Path | None = None) -> Path:
     library = directory / f"libfastdp_scan-{key}.so"
     if library.is_file():
         return library
-    directory.mkdir(parents=True, exist_ok=True)
+    try:
+        directory.mkdir(parents=True, exist_ok=True)
+    except OSError:  # a read-only home on the robot: build into a fresh temporary directory
+        directory = Path(tempfile.mkdtemp(prefix="fastdp-ops-"))
+        library = directory / library.name
     with tempfile.TemporaryDirectory(dir=directory) as tmp:
         built = Path(tmp) / library.name
         result = subprocess.run(

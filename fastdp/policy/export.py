@@ -114,8 +114,47 @@ class _FusedMambaInner(torch.autograd.Function):
 
         out = g.op(f"{DOMAIN}::{OP_TYPE}", xz, conv_t, conv_b, x_proj, dt_proj_t, dt_bias, A2, D)
         sizes = xz.type().varyingSizes()  # (B, L, 2D) -> (B, L, D)
-        out.setType(xz.type().with_sizes([*sizes[:-1], D.type().varyingSizes()[0]]))
-        return out
+        return _typed_like(out, xz, [*sizes[:-1], D.type().varyingSizes()[0]])
+
+
+def _typed_like(out, like, sizes):
+    """Give a custom-op output `like`'s dtype with `sizes` (None: dynamic) for ONNX shape checks."""
+    out.setType(like.type().with_sizes(sizes))
+    return out
+
+
+class _PointNormRelu(torch.autograd.Function):
+    """relu(LayerNorm(x + bias)) of (M, C) rows: the `ai.fastdp::PointNormRelu` node when traced
+    (one pass instead of onnxruntime's Gemm bias, LayerNormalization and Relu); torch otherwise."""
+
+    @staticmethod
+    def forward(ctx, x, bias, weight, norm_bias, eps):
+        return F.relu(F.layer_norm(x + bias, x.shape[-1:], weight, norm_bias, float(eps[0])))
+
+    @staticmethod
+    def symbolic(g, x, bias, weight, norm_bias, eps):
+        from fastdp.deploy.scan_op import DOMAIN
+
+        out = g.op(f"{DOMAIN}::PointNormRelu", x, bias, weight, norm_bias, eps)
+        return _typed_like(out, x, x.type().varyingSizes())
+
+
+class _PointNormMaxRelu(torch.autograd.Function):
+    """relu(max over points of LayerNorm(x + bias)), x (F, P, C) -> (F, C): DP3's last point
+    layer and max-pool as the `ai.fastdp::PointNormMaxRelu` node when traced; torch otherwise."""
+
+    @staticmethod
+    def forward(ctx, x, bias, weight, norm_bias, eps):
+        normed = F.layer_norm(x + bias, x.shape[-1:], weight, norm_bias, float(eps[0]))
+        return F.relu(normed.amax(dim=1))
+
+    @staticmethod
+    def symbolic(g, x, bias, weight, norm_bias, eps):
+        from fastdp.deploy.scan_op import DOMAIN
+
+        out = g.op(f"{DOMAIN}::PointNormMaxRelu", x, bias, weight, norm_bias, eps)
+        sizes = x.type().varyingSizes()
+        return _typed_like(out, x, [sizes[0], sizes[2]])
 
 
 def _conv_as_matmul(conv: nn.Conv1d, length: int) -> tuple[torch.Tensor, torch.Tensor]:
@@ -156,6 +195,7 @@ class _MambaDenoiser(nn.Module):
         shift, weight = _conv_as_matmul(backbone.head_conv, horizon)
         self.register_buffer("head_shift", shift)
         self.register_buffer("head_weight", weight)
+        self.horizon, self.head_window = horizon, weight.shape[0]  # ints: constant reshapes
         for i, layer in enumerate(backbone.layers):
             self.register_buffer(f"conv_band_{i}", _causal_conv_band(layer.mixer.conv1d, horizon))
             A_t = -torch.exp(layer.mixer.A_log.detach()).T.contiguous()  # (N, d_inner)
@@ -191,7 +231,7 @@ class _MambaDenoiser(nn.Module):
         norm = model.norm_f
         x = F.layer_norm(x, norm.normalized_shape, norm.weight, norm.bias, norm.eps)
         # the head conv as one matmul: the constant shift matrix gathers every token's window
-        windows = (self.head_shift @ x).reshape(x.shape[0], x.shape[1], -1)  # (B, L, K * H)
+        windows = (self.head_shift @ x).reshape(-1, self.horizon, self.head_window)
         x = mish_exp_div(windows @ self.head_weight + model.head_conv.bias)  # (B, L, H)
         return F.linear(x, model.head.weight, model.head.bias)
 
@@ -231,11 +271,15 @@ class _ObservationEncoder(nn.Module):
     function): the point normalization is folded into the first linear; the points of all frames
     are one (B T_o N, C) matrix, so each linear and its bias become one Gemm; and the last ReLU
     runs after the max-pool, on (B T_o, 256) instead of (B T_o N, 256): ReLU is monotonic, so
-    max(relu(x)) = relu(max(x))."""
+    max(relu(x)) = relu(max(x)). fused: each layer is a MatMul and one fastdp custom op for
+    bias + LayerNorm + ReLU (the last one with the max-pool)."""
 
-    def __init__(self, policy):
+    def __init__(self, policy, fused: bool = False):
         super().__init__()
-        self.encoder, self.normalizer = policy.obs_encoder, policy.normalizer
+        self.encoder, self.normalizer, self.fused = policy.obs_encoder, policy.normalizer, fused
+        self.num_points = policy.config.num_points
+        for i, layer in enumerate(self.encoder.point_mlp):  # eps as a tensor: a custom-op input
+            self.register_buffer(f"eps_{i}", torch.tensor([layer.norm.eps], dtype=torch.float32))
         first = self.encoder.point_mlp[0].linear
         scale, offset = (torch.as_tensor(v) for v in self.normalizer.scale_offset("point_cloud"))
         dim = self.encoder.point_dim
@@ -247,7 +291,6 @@ class _ObservationEncoder(nn.Module):
 
     def forward(self, point_cloud: torch.Tensor, agent_pos: torch.Tensor) -> torch.Tensor:
         encoder = self.encoder
-        batch_frames, points = point_cloud.shape[0] * point_cloud.shape[1], point_cloud.shape[2]
         x = point_cloud[..., : encoder.point_dim].reshape(-1, encoder.point_dim)
         last = len(encoder.point_mlp) - 1
         for i, layer in enumerate(encoder.point_mlp):
@@ -256,12 +299,22 @@ class _ObservationEncoder(nn.Module):
                 if i == 0
                 else (layer.linear.weight, layer.linear.bias)
             )
-            norm = layer.norm
+            norm, eps = layer.norm, getattr(self, f"eps_{i}")
+            if self.fused:  # the matmul in onnxruntime, bias + norm + relu (+ max) in one op
+                x = F.linear(x, weight)
+                if i < last:
+                    x = _PointNormRelu.apply(x, bias, norm.weight, norm.bias, eps)
+                else:
+                    x = x.reshape(-1, self.num_points, layer.linear.out_features)
+                    pooled = _PointNormMaxRelu.apply(x, bias, norm.weight, norm.bias, eps)
+                continue
             x = F.layer_norm(F.linear(x, weight, bias), norm.normalized_shape, norm.weight,
                              norm.bias, norm.eps)  # fmt: skip
             if i < last:
                 x = F.relu(x)
-        pooled = F.relu(x.reshape(batch_frames, points, -1).amax(dim=1))  # (B T_o, C)
+            else:
+                x = x.reshape(-1, self.num_points, layer.linear.out_features)
+                pooled = F.relu(x.amax(dim=1))  # (B T_o, C)
         state = self.normalizer.normalize("agent_pos", agent_pos).flatten(0, 1)
         features = torch.cat([encoder.point_proj(pooled), encoder.state_mlp(state)], dim=-1)
         return features.reshape(point_cloud.shape[0], -1)  # (B, T_o * F)
@@ -291,7 +344,7 @@ class ChunkGraph(nn.Module):
     def __init__(self, policy, timesteps: list[int], warm: bool, fused_scan: bool = False):
         super().__init__()
         self.policy, self.timesteps, self.warm = policy, list(timesteps), warm
-        self.encoder = _ObservationEncoder(policy)
+        self.encoder = _ObservationEncoder(policy, fused=fused_scan)
         if policy.config.backbone == "mamba":
             self.denoiser = _MambaDenoiser(
                 policy.model, self.timesteps, policy.config.horizon, fused_scan
