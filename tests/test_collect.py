@@ -7,6 +7,7 @@ import signal
 import subprocess
 import sys
 import time
+from pathlib import Path
 
 import numpy as np
 
@@ -159,6 +160,14 @@ def test_existing_output_unknown_task_and_bad_resume_exit_2(tmp_path, monkeypatc
     assert_same(before, arrays(out))  # same seed again
 
 
+def _running(pid: str) -> bool:
+    """The process exists and is not a zombie (Linux /proc)."""
+    try:
+        return Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()[0] != "Z"
+    except OSError:
+        return False
+
+
 def test_kill_leaves_complete_episodes_and_resume_finishes(tmp_path, monkeypatch):
     out = tmp_path / "killed.zarr"
     args = short(out, "--episodes", "40", "--seed", "2")
@@ -176,9 +185,15 @@ def test_kill_leaves_complete_episodes_and_resume_finishes(tmp_path, monkeypatch
                     break
             except Exception:  # not created yet, or caught mid-write: look again
                 continue
+        workers = Path(f"/proc/{proc.pid}/task/{proc.pid}/children").read_text().split()
         os.kill(proc.pid, signal.SIGKILL)
     finally:
         proc.wait()
+    # the orphaned workers notice and exit instead of waiting on the pool's queues forever
+    deadline = time.time() + 30
+    while time.time() < deadline and any(map(_running, workers)):
+        time.sleep(0.2)
+    assert workers and not any(map(_running, workers))
     buffer = ReplayBuffer.open(out)
     n = buffer.n_episodes
     assert 2 <= n < 40

@@ -10,7 +10,9 @@ from __future__ import annotations
 
 import concurrent.futures as cf
 import multiprocessing
+import os
 import signal
+import threading
 import time
 from collections.abc import Callable
 from dataclasses import asdict, dataclass, field
@@ -125,8 +127,23 @@ def _make_worker(config: CollectConfig) -> tuple:
     return env, make_expert(config.task)
 
 
+def _exit_with_parent() -> None:
+    """Exit when the parent process dies: a killed `fastdp collect` (kill -9, OOM) never closes
+    the pool's queues, so its workers would otherwise wait on them forever."""
+    parent = multiprocessing.parent_process()
+    if parent is None:
+        return
+
+    def watch() -> None:
+        parent.join()  # returns when the parent's sentinel closes
+        os._exit(1)
+
+    threading.Thread(target=watch, name="fastdp-parent-watch", daemon=True).start()
+
+
 def _init_worker(config: CollectConfig) -> None:
     signal.signal(signal.SIGINT, signal.SIG_IGN)  # the parent handles Ctrl-C and stops the pool
+    _exit_with_parent()
     _WORKER["env"], _WORKER["expert"] = _make_worker(config)
     _WORKER["config"] = config
 
