@@ -4,6 +4,8 @@ An export (`fastdp export RUN --out policy.onnx`) writes the cold-start graph to
 when the policy warm-starts, the warm-start graph to `policy.warm.onnx` beside it (see
 docs/deployment.md). Both graphs take the observation history in environment units and return the
 action chunk in environment units; normalization, encoder and the fixed DDIM schedule are inside.
+An export made with `--fused-scan` also needs fastdp's custom-op library, which is built from
+`scan_op.c` and registered with the session when the file uses the ops (fastdp/deploy/scan_op.py).
 
 Two ways to drive it:
 
