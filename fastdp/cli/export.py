@@ -65,9 +65,7 @@ def export_command(
     table.add_column()
     table.add_row("task", meta["task"] or "-")
     if fused_scan:
-        table.add_row(
-            "mamba blocks", "fused custom op ai.fastdp::MambaInner (load with fastdp.deploy)"
-        )
+        table.add_row("fused ops", "ai.fastdp MambaInner, PointNorm* (load with fastdp.deploy)")
     table.add_row(
         "horizons",
         f"T_o={meta['n_obs_steps']}  T_p={meta['horizon']}  T_a={meta['n_action_steps']}",
