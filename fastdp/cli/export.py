@@ -39,9 +39,9 @@ def export_command(
     fused_scan: bool = typer.Option(
         False,
         "--fused-scan",
-        help="One fastdp custom op per Mamba block instead of ~30 stock ONNX nodes: faster on "
-        "CPU, but the graph then runs only through fastdp.deploy (built with the system C "
-        "compiler on first load), not in a plain onnxruntime.",
+        help="fastdp's custom ops for each Mamba block (~40 stock ONNX nodes each) and the point "
+        "encoder's norms: ~2x faster on CPU, but the graph then runs only through fastdp.deploy "
+        "(built with the system C compiler on first load), not in a plain onnxruntime.",
     ),
 ) -> None:
     """Export a trained policy to ONNX: observation history + noise (+ prior) -> action chunk."""

@@ -111,13 +111,9 @@ static inline int32_t as_bits(float f) {
     return bits;
 }
 
-/* e^x = 2^k e^r with |r| <= ln2 / 2 and e^r from its Taylor series up to r^7 (relative error
-   < 1e-8); x is clamped to [-87, 88], where 2^k stays a normal float. */
-static inline float exp_f(float x) {
-    x = x < -87.0f ? -87.0f : x;
-    x = x > 88.0f ? 88.0f : x;
-    float k = __builtin_floorf(x * 1.44269504f + 0.5f);
-    float r = x - k * 0.693145751953125f - k * 1.428606765330187e-06f; /* ln2 in two parts */
+/* 2^k e^r for integer-valued k and |r| <= ln2 / 2: e^r from its Taylor series up to r^7
+   (relative error < 1e-8), 2^k from the float's exponent bits (k in [-126, 127]: normal). */
+static inline float scaled_exp(float k, float r) {
     float p = 1.0f / 5040.0f;
     p = p * r + 1.0f / 720.0f;
     p = p * r + 1.0f / 120.0f;
@@ -129,21 +125,20 @@ static inline float exp_f(float x) {
     return p * as_float(((int32_t)k + 127) << 23);
 }
 
-/* 2^x for x <= 0 (the decays): 2^k 2^r with |r| <= 1/2, 2^r = e^(r ln2) from the Taylor series
-   up to (r ln2)^7 (relative error < 1e-8); x is clamped at -126, where 2^k stays normal. */
+/* e^x with x clamped to [-87, 88]: k = round(x / ln2), r = x - k ln2 */
+static inline float exp_f(float x) {
+    x = x < -87.0f ? -87.0f : x;
+    x = x > 88.0f ? 88.0f : x;
+    float k = __builtin_floorf(x * 1.44269504f + 0.5f);
+    /* ln2 in two parts, so that r keeps its precision for large k */
+    return scaled_exp(k, x - k * 0.693145751953125f - k * 1.428606765330187e-06f);
+}
+
+/* 2^x for x <= 0 (the decays), clamped at -126: k = round(x), r = (x - k) ln2 */
 static inline float exp2_neg_f(float x) {
     x = x < -126.0f ? -126.0f : x;
     float k = __builtin_floorf(x + 0.5f);
-    float r = (x - k) * 0.693147181f;
-    float p = 1.0f / 5040.0f;
-    p = p * r + 1.0f / 720.0f;
-    p = p * r + 1.0f / 120.0f;
-    p = p * r + 1.0f / 24.0f;
-    p = p * r + 1.0f / 6.0f;
-    p = p * r + 0.5f;
-    p = p * r + 1.0f;
-    p = p * r + 1.0f;
-    return p * as_float(((int32_t)k + 127) << 23);
+    return scaled_exp(k, (x - k) * 0.693147181f);
 }
 
 /* log y for normal y >= 1: y = m 2^e with m in [sqrt(1/2), sqrt(2)), and

@@ -416,8 +416,8 @@ def export_policy(
 
     num_steps / warmup_steps: DDIM steps of cold / warm chunks (default: the policy config's);
     warmup: export the warm graph (default: config.warmup); verify: compare with predict_action;
-    fused_scan: one `ai.fastdp::MambaInner` custom-op node per Mamba block (fastdp.deploy
-    builds its library with the system C compiler when the graph is loaded).
+    fused_scan: one `ai.fastdp::MambaInner` custom-op node per Mamba block and the PointNorm ops
+    in the encoder (fastdp.deploy builds their library with the system C compiler on load).
     """
     import onnx
 
