@@ -464,6 +464,9 @@ def test_fused_scan_needs_a_compiler_and_the_mamba_backbone(tmp_path, monkeypatc
     from fastdp.deploy.scan_op import library_path
     from fastdp.errors import FastDPError
 
+    built = library_path(tmp_path)
+    monkeypatch.setenv("PATH", str(tmp_path))  # no compiler any more: the cached library serves
+    assert library_path(tmp_path) == built
     monkeypatch.setenv("CC", "no-such-compiler-fastdp")
     with pytest.raises(FastDPError, match="needs a C compiler"):
         library_path(tmp_path)

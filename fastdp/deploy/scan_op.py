@@ -45,11 +45,6 @@ def uses_scan_op(model_path: str | Path) -> bool:
 def library_path(cache_dir: str | Path | None = None) -> Path:
     """The compiled custom-op library (built now if this source, compiler and CPU have none)."""
     compiler = os.environ.get("CC", "cc")
-    if shutil.which(compiler) is None:
-        raise FastDPError(
-            f"the fused-scan graph needs a C compiler to build its onnxruntime op: '{compiler}' is "
-            "not on PATH (install gcc or set CC, or export without --fused-scan)"
-        )
     source = SOURCE.read_bytes()
     key = hashlib.sha256(
         source + " ".join((compiler, *CFLAGS, platform.machine(), platform.node())).encode()
@@ -58,6 +53,11 @@ def library_path(cache_dir: str | Path | None = None) -> Path:
     library = directory / f"libfastdp_scan-{key}.so"
     if library.is_file():
         return library
+    if shutil.which(compiler) is None:  # needed only to build: a cached library runs without one
+        raise FastDPError(
+            f"the fused-scan graph needs a C compiler to build its onnxruntime op: '{compiler}' is "
+            "not on PATH (install gcc or set CC, or export without --fused-scan)"
+        )
     try:
         directory.mkdir(parents=True, exist_ok=True)
     except OSError:  # a read-only home on the robot: build into a fresh temporary directory
