@@ -4,7 +4,7 @@
                                  [--workers 1 2] [--out result.json]
 
 Part 1 times the pieces of one step on one env (physics + expert, depth render, back-projection
-+ crop, FPS). Part 2 runs the real `fastdp.envs.collect.collect` (full 200-step episodes, kept
++ crop, FPS). Part 2 runs the real `fastdp.sources.collect.collect` (full 200-step episodes, kept
 whatever the outcome) with each worker count and reports env steps/s: overall (including worker
 start-up) and steady (from the first committed episode to the last).
 """
@@ -21,8 +21,8 @@ from pathlib import Path
 import numpy as np
 
 from fastdp.envs import make_env, make_expert
-from fastdp.envs.collect import CollectConfig, collect
 from fastdp.envs.pointcloud import crop_mask, depth_to_world, sample_indices
+from fastdp.sources.collect import CollectConfig, collect
 
 
 def time_step_parts(task: str, steps: int, num_points: int) -> dict[str, float]:

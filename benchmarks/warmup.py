@@ -145,9 +145,9 @@ def main() -> None:
 
     import torch
 
-    from fastdp.envs.evaluate import check_env_fits, evaluate
     from fastdp.policy import FastDPPolicy
     from fastdp.policy.checkpoint import read_run_config
+    from fastdp.rollout.evaluate import check_env_fits, evaluate
 
     torch.set_num_threads(args.threads)
     run_config = read_run_config(args.run)

@@ -17,10 +17,10 @@ pytest.importorskip("gymnasium_robotics", reason="the adroit extra is not instal
 import gymnasium as gym  # noqa: E402
 
 from fastdp.data import ReplayBuffer  # noqa: E402
-from fastdp.data.minari_import import import_minari  # noqa: E402
 from fastdp.envs import get_task, list_tasks, make_env  # noqa: E402
 from fastdp.envs.adroit import ADROIT_TASKS, require_gymnasium_robotics  # noqa: E402
 from fastdp.errors import FastDPError  # noqa: E402
+from fastdp.sources.minari import import_minari  # noqa: E402
 
 STEPS = 20  # per recorded episode
 DOOR_ID = "test/door/random-v0"
@@ -372,7 +372,7 @@ def _write_dp3_adroit_file(path, action_dim: int, episode_lengths=(120, 110)) ->
 @pytest.mark.parametrize(("task", "action_dim"), [("adroit/hammer", 26), ("adroit/pen", 24)])
 def test_dp3_adroit_file_loads_and_fits_the_env(tmp_path, task, action_dim):
     from fastdp.data.dataset import PointCloudDataset
-    from fastdp.envs.evaluate import check_env_fits
+    from fastdp.rollout.evaluate import check_env_fits
 
     path = tmp_path / "adroit_dp3_expert.zarr"
     _write_dp3_adroit_file(path, action_dim)

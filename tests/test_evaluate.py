@@ -11,15 +11,15 @@ import imageio.v2 as imageio
 import numpy as np
 import pytest
 
-from fastdp.envs.evaluate import (
+from fastdp.errors import FastDPError
+from fastdp.rollout.evaluate import (
     check_env_fits,
     check_policy_fits,
     evaluate,
     latency_stats,
     wilson_interval,
 )
-from fastdp.envs.runner import PolicyCall
-from fastdp.errors import FastDPError
+from fastdp.rollout.runner import PolicyCall
 
 Z = 1.959963984540054
 
@@ -287,7 +287,7 @@ def test_eval_cli_torch_and_onnx_play_the_same_episodes(tmp_path):
     from typer.testing import CliRunner
 
     from fastdp.cli.main import app
-    from fastdp.policy.export import export_run
+    from fastdp.export.graph import export_run
 
     ckpt = tiny_checkpoint(tmp_path / "ckpt")
     args = ["--episodes", "2", "--steps", "8", "--prior", "plan"]

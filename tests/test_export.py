@@ -15,8 +15,8 @@ from typer.testing import CliRunner
 
 from fastdp.data.normalizer import LimitsNormalizer
 from fastdp.deploy import OnnxInputError, OnnxPolicy, read_metadata, warm_graph_path
+from fastdp.export.graph import example_inputs, export_policy
 from fastdp.policy import FastDPPolicy, PolicyConfig
-from fastdp.policy.export import example_inputs, export_policy
 
 TINY = dict(
     num_points=32,
@@ -40,7 +40,7 @@ VARIANTS = {
     "unet": dict(
         backbone="unet", unet_down_dims=(8, 16, 32), num_inference_steps=3, warmup_steps=2
     ),
-    # the mamba policy with the fused-scan custom op (fastdp/deploy/scan_op.c)
+    # the mamba policy with the fused-scan custom op (fastdp/deploy/ops/fastdp_ops.c)
     "mamba-fused": dict(backbone="mamba", n_layers=2, hidden_dim=32),
 }
 
@@ -86,7 +86,7 @@ def onnx_policy(path, **kwargs) -> OnnxPolicy:
 def test_export_encoder_equals_encode_observation(use_rgb, channels):
     """The export's rewritten encoder (normalization folded in, ReLU after the max) is the same
     function as the policy's, for xyz clouds, xyz of an xyzrgb cloud, and xyzrgb."""
-    from fastdp.policy.export import _ObservationEncoder
+    from fastdp.export.graph import _ObservationEncoder
 
     cfg = PolicyConfig(**TINY, **VARIANTS["mamba"], use_rgb=use_rgb, point_dim=3 + 3 * use_rgb)
     rng = np.random.default_rng(3)
@@ -381,7 +381,7 @@ def _custom_op_session(op_type: str, shapes: dict[str, tuple[int, ...]]):
     import onnxruntime as ort
     from onnx import TensorProto, helper
 
-    from fastdp.deploy.scan_op import DOMAIN, library_path
+    from fastdp.deploy.ops import DOMAIN, library_path
 
     names = list(shapes)
     graph = helper.make_graph(
@@ -461,7 +461,7 @@ def test_fused_point_norm_ops_equal_layer_norm_relu_and_max(channels):
 
 
 def test_fused_scan_needs_a_compiler_and_the_mamba_backbone(tmp_path, monkeypatch):
-    from fastdp.deploy.scan_op import library_path
+    from fastdp.deploy.ops import library_path
     from fastdp.errors import FastDPError
 
     built = library_path(tmp_path)

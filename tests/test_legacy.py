@@ -11,8 +11,8 @@ import pytest
 import torch
 
 from fastdp.deploy import OnnxPolicy
+from fastdp.export.graph import export_policy
 from fastdp.policy import FastDPPolicy
-from fastdp.policy.export import export_policy
 
 LEGACY = Path(__file__).parent / "data" / "legacy"
 CASES = {"mamba": False, "mamba-prior-eps": False, "unet": False, "mamba-fused": True}

@@ -8,7 +8,7 @@ import gymnasium as gym
 import numpy as np
 import pytest
 
-from fastdp.envs.runner import ChunkEnvFactory, EpisodeState, run_episodes
+from fastdp.rollout.runner import ChunkEnvFactory, EpisodeState, run_episodes
 
 T_O, T_P, T_A, A = 2, 8, 4, 2
 
@@ -160,7 +160,7 @@ def test_mixed_batches_and_worker_count_do_not_change_results():
 
 def test_episode_state_history_longer_than_horizon_keeps_last_actions():
     state = EpisodeState(index=0, seed=0, horizon=4, n_action_steps=2)
-    from fastdp.envs.runner import StepLog
+    from fastdp.rollout.runner import StepLog
 
     for k in range(3):
         chunk = np.arange(4, dtype=np.float32)[:, None] + 10 * k  # (T_p=4, A=1)

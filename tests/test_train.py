@@ -1,5 +1,5 @@
-"""`fastdp train` / `fastdp.policy.train`: loss goes down, resume continuity, kill safety, NaN stop,
-EMA and schedule math, bad input. Tiny configs on tiny synthetic datasets."""
+"""`fastdp train` / `fastdp.training.train`: loss goes down, resume continuity, kill safety, NaN
+stop, EMA and schedule math, bad input. Tiny configs on tiny synthetic datasets."""
 
 from __future__ import annotations
 
@@ -21,9 +21,9 @@ from safetensors.torch import load_file
 from typer.testing import CliRunner
 
 from fastdp.errors import FastDPError
-from fastdp.policy import run_io
-from fastdp.policy.ema import EMA
-from fastdp.policy.train import TrainConfig, epoch_shard, lr_lambda, protocol_score, train
+from fastdp.training import run_io
+from fastdp.training.ema import EMA
+from fastdp.training.train import TrainConfig, epoch_shard, lr_lambda, protocol_score, train
 
 # A policy small enough that an epoch of the tiny dataset takes milliseconds.
 TINY_POLICY = {
@@ -173,7 +173,7 @@ def test_resume_continues_bit_for_bit(dataset, tmp_path):
 
 KILL_SCRIPT = """
 import sys
-from fastdp.policy.train import TrainConfig, train
+from fastdp.training.train import TrainConfig, train
 train(sys.argv[1], sys.argv[2], {policy!r}, TrainConfig(epochs=100000, batch_size=8,
       checkpoint_every=1, device="cpu", threads=1), progress=False)
 """
@@ -358,7 +358,7 @@ def test_rollouts_during_training_feed_metrics_summary_and_plot(tmp_path, monkey
         n = round(rate * episodes)
         return {"success_rate": rate, "n_success": n, "episodes": episodes, "ci95": [0.0, 1.0]}
 
-    monkeypatch.setattr("fastdp.envs.evaluate.evaluate", scripted_evaluate)
+    monkeypatch.setattr("fastdp.rollout.evaluate.evaluate", scripted_evaluate)
     log = io.StringIO()
     config = tiny_config(epochs=7, eval_every=1, eval_episodes=10, checkpoint_every=7)
     result = train(data, tmp_path / "run", TINY_POLICY, config, console=Console(file=log))

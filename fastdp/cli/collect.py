@@ -51,8 +51,8 @@ def collect_command(
     ),
 ) -> None:
     """Run the task's scripted expert for full episodes and save the successful ones."""
-    from fastdp.envs.collect import CollectConfig, collect
     from fastdp.envs.registry import get_task
+    from fastdp.sources.collect import CollectConfig, collect
 
     spec = get_task(task)
     out = out if out is not None else Path("data") / f"{spec.id.replace('/', '_')}.zarr"

@@ -137,7 +137,7 @@ def register(app: typer.Typer) -> None:
         ),
     ) -> None:
         """Run the policy closed loop: success rate (95% Wilson CI), latency, videos."""
-        from fastdp.envs.evaluate import check_env_fits, evaluate
+        from fastdp.rollout.evaluate import check_env_fits, evaluate
 
         if prior is not None and prior not in PRIORS:
             raise FastDPError(f"--prior must be one of {', '.join(PRIORS)}, not {prior!r}")

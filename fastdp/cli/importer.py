@@ -37,7 +37,7 @@ def minari_command(
     image: bool = typer.Option(False, "--image", help="Also store the camera image (data/img)."),
 ) -> None:
     """Restore each recorded simulator state, render point cloud + agent_pos, write DP3's layout."""
-    from fastdp.data.minari_import import EpisodeOutcome, import_minari
+    from fastdp.sources.minari import EpisodeOutcome, import_minari
 
     console = Console()
     counts = {"kept": 0, "failed": 0, "unrestorable": 0, "steps": 0}

@@ -35,7 +35,7 @@ def _read_config_file(path: Path) -> dict:
 def _configs(base: dict, policy_flags: dict, train_flags: dict):
     """(policy fields, TrainConfig): `base` sections with the flags given explicitly on top."""
     from fastdp.policy.config import UNET_SMALL_DOWN_DIMS, PolicyConfig
-    from fastdp.policy.train import TrainConfig
+    from fastdp.training.train import TrainConfig
 
     policy = dict(base.get("policy", {}))
     preset = policy_flags.pop("unet_preset")
@@ -133,7 +133,7 @@ def register(app: typer.Typer) -> None:
         progress: bool = typer.Option(True, "--progress/--no-progress", help="Show a live bar."),
     ) -> None:
         """Train a policy on DATASET into RUN (checkpoints, metrics.jsonl, loss/success plots)."""
-        from fastdp.policy.train import train
+        from fastdp.training.train import train
 
         _choice(backbone, BACKBONES, "--backbone")
         _choice(unet_preset, UNET_PRESETS, "--unet-preset")

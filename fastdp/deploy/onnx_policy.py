@@ -5,7 +5,7 @@ when the policy warm-starts, the warm-start graph to `policy.warm.onnx` beside i
 docs/deployment.md). Both graphs take the observation history in environment units and return the
 action chunk in environment units; normalization, encoder and the fixed DDIM schedule are inside.
 An export made with `--fused-scan` also needs fastdp's custom-op library, which is built from
-`scan_op.c` and registered with the session when the file uses the ops (fastdp/deploy/scan_op.py).
+`scan_op.c` and registered with the session when the file uses the ops (fastdp/deploy/ops/__init__.py).
 
 Two ways to drive it:
 
@@ -29,7 +29,7 @@ from typing import Any
 import numpy as np
 import onnxruntime as ort
 
-from fastdp.deploy.scan_op import library_path, uses_scan_op
+from fastdp.deploy.ops import library_path, uses_scan_op
 from fastdp.errors import FastDPError
 
 METADATA_FORMAT = "fastdp.onnx_policy/1"
@@ -293,7 +293,7 @@ class OnnxPolicy:
 
         `history`: the last T_p executed actions, front-padded with the earliest one; `plan`: the
         previous chunk minus what was executed, its last action repeated to length T_p. The same
-        rules as the eval runner (`fastdp.envs.runner.EpisodeState.prior`).
+        rules as the eval runner (`fastdp.rollout.runner.EpisodeState.prior`).
         """
         if not self.warmup or self._last_chunk is None or not self._executed:
             return None

@@ -7,7 +7,7 @@ objects and drops the table top, 512 points by FPS. `agent_pos` is DP3's: the 24
 angles (wrist and fingers, without the arm joints). `info["full_state"]` is a flat float64 vector
 (`qpos`, `qvel`, then the task's scene parameters such as the door position) that
 `restore_full_state` puts back into the simulator, which is how recorded demonstrations are
-replayed (`fastdp.data.minari_import`).
+replayed (`fastdp.sources.minari`).
 
 gymnasium_robotics is imported only inside the functions that build envs, so this module (and
 the task list) works without the extra installed.

@@ -5,7 +5,7 @@ from __future__ import annotations
 import gymnasium as gym
 import numpy as np
 
-from fastdp.envs import metaworld_env as mw
+from fastdp.envs import metaworld as mw
 from fastdp.envs.pointcloud import SAMPLERS, PointCloudObservation
 from fastdp.envs.registry import get_task
 from fastdp.errors import FastDPError

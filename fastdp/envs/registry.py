@@ -25,7 +25,7 @@ class TaskSpec:
 
 
 def _metaworld_specs() -> list[TaskSpec]:
-    from fastdp.envs import metaworld_env as mw
+    from fastdp.envs import metaworld as mw
 
     experts = mw.metaworld_expert_classes()
     specs = []

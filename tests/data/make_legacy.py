@@ -22,7 +22,7 @@ sys.path.insert(0, str(HERE.parent))
 from test_export import make_policy  # noqa: E402
 
 from fastdp.deploy import OnnxPolicy  # noqa: E402
-from fastdp.policy.export import example_inputs, export_policy  # noqa: E402
+from fastdp.export.graph import example_inputs, export_policy  # noqa: E402
 
 OUT = HERE / "legacy"
 CASES = {  # name -> (variant of tests/test_export.py, fused_scan)
@@ -55,8 +55,15 @@ def main() -> None:
             case / "io.npz", **inputs, torch_cold=torch_cold, torch_warm=torch_warm,
             onnx_cold=onnx_cold, onnx_warm=onnx_warm,
         )  # fmt: skip
-        print(name, json.dumps({"cold": float(np.abs(torch_cold - onnx_cold).max()),
-                                "warm": float(np.abs(torch_warm - onnx_warm).max())}))
+        print(
+            name,
+            json.dumps(
+                {
+                    "cold": float(np.abs(torch_cold - onnx_cold).max()),
+                    "warm": float(np.abs(torch_warm - onnx_warm).max()),
+                }
+            ),
+        )
 
 
 if __name__ == "__main__":

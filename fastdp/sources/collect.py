@@ -158,7 +158,7 @@ def _worker_attempt(attempt: int) -> tuple[int, dict[str, np.ndarray], bool]:
 
 # -- parent side -----------------------------------------------------------------------------
 def _provenance(config: CollectConfig, spec, camera: str, steps: int) -> dict:
-    from fastdp.envs import metaworld_env as mw
+    from fastdp.envs import metaworld as mw
 
     attrs = {
         "task": spec.id,

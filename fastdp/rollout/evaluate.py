@@ -12,14 +12,14 @@ from pathlib import Path
 import gymnasium as gym
 import numpy as np
 
-from fastdp.envs.runner import (
+from fastdp.errors import FastDPError
+from fastdp.rollout.runner import (
     ChunkEnvFactory,
     EpisodeResult,
     PolicyCall,
     run_episodes,
     summarize_calls,
 )
-from fastdp.errors import FastDPError
 
 Z_95 = 1.959963984540054  # standard normal quantile 0.975
 LATENCY_SKIP_CALLS = 3  # first policy calls (allocation, lazy init) left out of the latency stats

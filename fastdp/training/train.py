@@ -24,10 +24,9 @@ from rich.console import Console
 
 import fastdp
 from fastdp.errors import FastDPError
-from fastdp.policy import run_io
-from fastdp.policy import train_setup as setup
 from fastdp.policy.config import PolicyConfig, config_from_dict
-from fastdp.policy.ema import EMA
+from fastdp.training import run_io, setup
+from fastdp.training.ema import EMA
 
 
 @dataclass(frozen=True)

@@ -92,9 +92,9 @@ def _causal_conv_band(conv: nn.Conv1d, length: int) -> torch.Tensor:
 
 class _FusedMambaInner(torch.autograd.Function):
     """A Mamba block between in_proj and out_proj (causal conv, x and dt projections, selective
-    scan, gate) as one `ai.fastdp::MambaInner` node when traced for ONNX (the custom op of
-    fastdp/deploy/scan_op.c); the same computation in PyTorch otherwise. Inputs: xz (B, L, 2D);
-    conv_t (K, D), conv_b (D); x_proj (R + 2N, D); dt_proj_t (R, D), dt_bias (D);
+    scan, gate) as one `ai.fastdp::MambaInner` node when traced for ONNX (the custom op
+    of fastdp/deploy/ops/fastdp_ops.c); the same computation in PyTorch otherwise. Inputs: xz
+    (B, L, 2D); conv_t (K, D), conv_b (D); x_proj (R + 2N, D); dt_proj_t (R, D), dt_bias (D);
     A2 = A^T log2(e) (N, D); D (D)."""
 
     @staticmethod
@@ -110,7 +110,7 @@ class _FusedMambaInner(torch.autograd.Function):
 
     @staticmethod
     def symbolic(g, xz, conv_t, conv_b, x_proj, dt_proj_t, dt_bias, A2, D):
-        from fastdp.deploy.scan_op import DOMAIN, OP_TYPE
+        from fastdp.deploy.ops import DOMAIN, OP_TYPE
 
         out = g.op(f"{DOMAIN}::{OP_TYPE}", xz, conv_t, conv_b, x_proj, dt_proj_t, dt_bias, A2, D)
         sizes = xz.type().varyingSizes()  # (B, L, 2D) -> (B, L, D)
@@ -133,7 +133,7 @@ class _PointNormRelu(torch.autograd.Function):
 
     @staticmethod
     def symbolic(g, x, bias, weight, norm_bias, eps):
-        from fastdp.deploy.scan_op import DOMAIN
+        from fastdp.deploy.ops import DOMAIN
 
         out = g.op(f"{DOMAIN}::PointNormRelu", x, bias, weight, norm_bias, eps)
         return _typed_like(out, x, x.type().varyingSizes())
@@ -150,7 +150,7 @@ class _PointNormMaxRelu(torch.autograd.Function):
 
     @staticmethod
     def symbolic(g, x, bias, weight, norm_bias, eps):
-        from fastdp.deploy.scan_op import DOMAIN
+        from fastdp.deploy.ops import DOMAIN
 
         out = g.op(f"{DOMAIN}::PointNormMaxRelu", x, bias, weight, norm_bias, eps)
         sizes = x.type().varyingSizes()
@@ -514,7 +514,7 @@ def _export_graph(
     """Trace `graph` to `path` (atomically) with a dynamic batch axis and the metadata props."""
     import onnx
 
-    from fastdp.deploy.scan_op import DOMAIN
+    from fastdp.deploy.ops import DOMAIN
 
     names = INPUTS_WARM if kind == "warm" else INPUTS_COLD
     args = tuple(example_inputs(graph.policy, batch=2, warm=kind == "warm").values())

@@ -12,11 +12,11 @@ import torch
 import torch.distributed as dist
 
 from fastdp.errors import FastDPError
-from fastdp.policy import run_io
 from fastdp.policy.config import PolicyConfig
+from fastdp.training import run_io
 
 if TYPE_CHECKING:
-    from fastdp.policy.train import TrainConfig
+    from fastdp.training.train import TrainConfig
 
 # TrainConfig fields a resumed run must keep (they define the optimisation it continues).
 RESUME_LOCKED = ("batch_size", "lr", "betas", "weight_decay", "lr_warmup_steps", "ema_power")
@@ -115,7 +115,7 @@ def eval_setup(config: TrainConfig, train_set, policy_config: PolicyConfig):
         return task, {}
     if not task:
         raise FastDPError(f"{train_set.path} names no task; pass --env to evaluate while training")
-    from fastdp.envs.evaluate import check_env_fits
+    from fastdp.rollout.evaluate import check_env_fits
 
     env_kwargs = check_env_fits(policy_config.to_dict(), task)
     camera = train_set.attrs.get("camera")
@@ -189,8 +189,8 @@ def fork_rng(device: torch.device):
 
 
 def evaluate(ema_policy, task: str, config: TrainConfig, env_kwargs: dict, device) -> dict:
-    from fastdp.envs.evaluate import evaluate
     from fastdp.policy import TorchChunkPolicy
+    from fastdp.rollout.evaluate import evaluate
 
     runner = TorchChunkPolicy(ema_policy, device=str(device))
     with fork_rng(device):  # rollouts leave the training RNG stream untouched

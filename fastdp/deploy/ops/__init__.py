@@ -1,12 +1,12 @@
-"""The fused Mamba-block custom op for onnxruntime (`scan_op.c`), built on first use.
+"""The fused Mamba-block custom op for onnxruntime (`fastdp_ops.c`), built on first use.
 
 `fastdp export --fused-scan` writes graphs whose Mamba blocks call one `ai.fastdp::MambaInner`
 node each (causal conv, x/dt projections, selective scan, gate: everything between in_proj and
 out_proj) instead of ~40 stock nodes (docs/deployment.md). onnxruntime runs such a graph once the
-op's shared library is registered with the session: `library_path()` compiles `scan_op.c` with the
-system C compiler (`$CC`, else `cc`) into the cache directory, once per source, compiler and
-machine, and returns the library's path. Standard library only: importing this does not import
-torch.
+op's shared library is registered with the session: `library_path()` compiles `fastdp_ops.c`
+with the system C compiler (`$CC`, else `cc`) into the cache directory, once per source,
+compiler and machine, and returns the library's path. Standard library only: importing this does
+not import torch.
 """
 
 from __future__ import annotations
@@ -23,7 +23,7 @@ from fastdp.errors import FastDPError
 
 DOMAIN = "ai.fastdp"
 OP_TYPE = "MambaInner"
-SOURCE = Path(__file__).with_name("scan_op.c")
+SOURCE = Path(__file__).with_name("fastdp_ops.c")
 # -fno-trapping-math lets gcc vectorize the branch-free exp/log; -march=native because the library
 # is built on the machine that runs it; on x86, full-width AVX-512 where the CPU has it
 CFLAGS = (
