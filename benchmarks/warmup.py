@@ -33,8 +33,10 @@ class Setting:
 
 
 def settings(fraction: str, with_prior_run: bool) -> list[Setting]:
+    from fastdp.deploy.prior import WARMUP_PRIORS
+
     out = [Setting("cold, 10 steps", "main", False, 10)]
-    for prior in ("history", "plan"):
+    for prior in WARMUP_PRIORS:
         for steps in (5, 3):
             out.append(Setting(f"warm {prior}, {steps} steps", "main", True, steps, prior))
     out.append(Setting(f"warm history, 5 steps, start {fraction}", "main", True, 5, start=fraction))

@@ -2,7 +2,10 @@
 
 from __future__ import annotations
 
+import json
+import subprocess
 import sys
+from pathlib import Path
 
 import gymnasium as gym
 import numpy as np
@@ -71,6 +74,33 @@ def test_gl_prefers_egl_then_osmesa_then_names_packages(monkeypatch):
 
     monkeypatch.setenv("MUJOCO_GL", "glfw")  # an explicit choice is left alone
     assert gl.configure_gl(can_load=lambda libs: False) == "glfw"
+
+
+@pytest.mark.skipif(not sys.platform.startswith("linux"), reason="EGL/OSMesa are Linux backends")
+def test_gl_is_chosen_at_the_first_render_even_after_mujoco_was_imported():
+    # a fresh process without MUJOCO_GL or a display: mujoco is imported (choosing GLFW) before
+    # fastdp.envs; importing sets nothing, and the first render still gets a headless context
+    code = (
+        "import json, os, mujoco, fastdp.envs\n"
+        "assert 'MUJOCO_GL' not in os.environ\n"
+        "env = fastdp.envs.make_env('metaworld/reach', num_points=64, render_size=32)\n"
+        "obs, _ = env.reset(seed=0)\n"
+        "frame = env.get_wrapper_attr('render_rgb')(32, 32)\n"
+        "context = next(iter(env._renderers.values()))._gl_context\n"
+        "print(json.dumps([os.environ['MUJOCO_GL'], type(context).__module__,"
+        " obs['point_cloud'].shape, frame.shape, int(frame.max())]))\n"
+        "env.close()\n"
+    )
+    env = {"PATH": "/usr/bin:/bin", "HOME": str(Path.home())}
+    out = subprocess.run(
+        [sys.executable, "-c", code], capture_output=True, text=True, env=env, timeout=120
+    )
+    assert out.returncode == 0, out.stderr[-2000:]
+    backend, module, cloud, frame, brightest = json.loads(out.stdout.strip().splitlines()[-1])
+    assert backend in ("egl", "osmesa")
+    assert module == f"mujoco.{backend}"
+    assert (cloud, frame) == ([64, 3], [32, 32, 3])
+    assert brightest > 0  # the scene was drawn, not an empty buffer
 
 
 # -- back-projection against known geometry -----------------------------------------------------

@@ -159,7 +159,7 @@ def test_mixed_batches_and_worker_count_do_not_change_results():
 
 
 def test_episode_state_history_longer_than_horizon_keeps_last_actions():
-    state = EpisodeState(index=0, seed=0, horizon=4, n_action_steps=2)
+    state = EpisodeState(index=0, seed=0, horizon=4)
     from fastdp.rollout.runner import StepLog
 
     for k in range(3):
@@ -209,3 +209,18 @@ def test_env_crash_is_a_failed_episode_and_the_rest_go_on(workers):
     ok = [results[i] for i in (0, 2, 4)]
     assert all(r.error is None for r in ok)
     assert [r.steps for r in ok] == [3, 11, 7]  # the env rebuilt after a crash plays on normally
+
+
+def test_prior_rule_is_one_function_shared_with_the_deploy_runtime():
+    from fastdp.deploy.prior import WARMUP_PRIORS, warm_start_prior
+
+    assert WARMUP_PRIORS == ("history", "plan")
+    executed = [np.array([v], np.float32) for v in (1, 2, 3)]
+    chunk = np.arange(4, dtype=np.float32)[:, None] + 10  # (T_p=4, A=1)
+    np.testing.assert_array_equal(
+        warm_start_prior("history", executed, chunk, 3, 4)[:, 0], [1, 1, 2, 3]
+    )
+    np.testing.assert_array_equal(warm_start_prior("plan", executed, chunk, 3, 4)[:, 0], [13] * 4)
+    np.testing.assert_array_equal(warm_start_prior("plan", executed, chunk, 4, 4)[:, 0], [13] * 4)
+    assert warm_start_prior("history", [], chunk, 0, 4) is None  # cold first chunk
+    assert warm_start_prior("plan", executed, None, 0, 4) is None

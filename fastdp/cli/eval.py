@@ -10,8 +10,6 @@ from rich.table import Table
 
 from fastdp.errors import FastDPError
 
-PRIORS = ("history", "plan")
-
 
 def _load_torch_policy(path: str, device: str, threads: int, warmup, warmup_steps, prior):
     """(runner callable, policy config dict, task id or None) from a run or checkpoint dir."""
@@ -137,10 +135,11 @@ def register(app: typer.Typer) -> None:
         ),
     ) -> None:
         """Run the policy closed loop: success rate (95% Wilson CI), latency, videos."""
+        from fastdp.deploy.prior import WARMUP_PRIORS
         from fastdp.rollout.evaluate import check_env_fits, evaluate
 
-        if prior is not None and prior not in PRIORS:
-            raise FastDPError(f"--prior must be one of {', '.join(PRIORS)}, not {prior!r}")
+        if prior is not None and prior not in WARMUP_PRIORS:
+            raise FastDPError(f"--prior must be one of {', '.join(WARMUP_PRIORS)}, not {prior!r}")
         if onnx is not None:
             policy, shapes, trained_task = _load_onnx_policy(
                 onnx, threads, warmup, warmup_steps, prior

@@ -1,4 +1,8 @@
-"""Datasets: the zarr replay buffer (DP3 layout), sequence sampler, normalizer and torch Dataset."""
+"""Datasets: the zarr replay buffer (DP3 layout), sequence sampler, normalizer, torch Dataset,
+and the summary and plots of `fastdp data`.
+
+Imports no other fastdp subpackage (only fastdp.errors); torch only for the Dataset.
+"""
 
 from fastdp.data.normalizer import LimitsNormalizer
 from fastdp.data.replay_buffer import ReplayBuffer

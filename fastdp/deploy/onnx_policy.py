@@ -4,8 +4,8 @@ An export (`fastdp export RUN --out policy.onnx`) writes the cold-start graph to
 when the policy warm-starts, the warm-start graph to `policy.warm.onnx` beside it (see
 docs/deployment.md). Both graphs take the observation history in environment units and return the
 action chunk in environment units; normalization, encoder and the fixed DDIM schedule are inside.
-An export made with `--fused-scan` also needs fastdp's custom-op library, which is built from
-`scan_op.c` and registered with the session when the file uses the ops (fastdp/deploy/ops/__init__.py).
+An export made with `--fused-scan` also needs fastdp's custom-op library, built from `fastdp_ops.c`
+and registered with the session when the file uses the ops (fastdp/deploy/ops/__init__.py).
 
 Two ways to drive it:
 
@@ -29,7 +29,8 @@ from typing import Any
 import numpy as np
 import onnxruntime as ort
 
-from fastdp.deploy.ops import library_path, uses_scan_op
+from fastdp.deploy.ops import fastdp_cache_dir, library_path, uses_scan_op
+from fastdp.deploy.prior import warm_start_prior
 from fastdp.errors import FastDPError
 
 METADATA_FORMAT = "fastdp.onnx_policy/1"
@@ -92,11 +93,6 @@ def _open_session(
         raise FastDPError(f"{path} is not a loadable ONNX model ({exc})") from exc
 
 
-def _default_cache_dir() -> Path:
-    base = os.environ.get("XDG_CACHE_HOME") or Path.home() / ".cache"
-    return Path(base) / "fastdp" / "onnxruntime"
-
-
 def _cached_session(
     path: Path,
     threads: int,
@@ -157,7 +153,7 @@ class OnnxPolicy:
         cache_dir: str | Path | None = "default",
     ) -> None:
         self.path = Path(path)
-        cache = _default_cache_dir() if cache_dir == "default" else cache_dir
+        cache = fastdp_cache_dir("onnxruntime") if cache_dir == "default" else cache_dir
         cache = Path(cache) if cache is not None else None
         self._cold, cold_cached = _cached_session(self.path, threads, providers, cache)
         self.optimized_paths: dict[str, Path] = {"cold": cold_cached} if cold_cached else {}
@@ -291,22 +287,17 @@ class OnnxPolicy:
     def prior(self) -> np.ndarray | None:
         """The warm-start prior (T_p, A) for the next chunk; None (cold) for the first chunk.
 
-        `history`: the last T_p executed actions, front-padded with the earliest one; `plan`: the
-        previous chunk minus what was executed, its last action repeated to length T_p. The same
-        rules as the eval runner (`fastdp.rollout.runner.EpisodeState.prior`).
+        The rule of `fastdp.deploy.prior` (the eval runner's too), over the actions handed out.
         """
-        if not self.warmup or self._last_chunk is None or not self._executed:
+        if not self.warmup:
             return None
-        T_p = self.horizon
-        if self.warmup_prior == "history":
-            past = np.stack(self._executed[-T_p:])  # (<= T_p, A)
-            pad = np.repeat(past[:1], T_p - len(past), axis=0)
-            return np.concatenate([pad, past], axis=0)
-        rest = self._last_chunk[self._last_chunk_executed :]
-        if len(rest) == 0:
-            rest = self._last_chunk[-1:]
-        pad = np.repeat(rest[-1:], T_p - len(rest), axis=0)
-        return np.concatenate([rest, pad], axis=0)
+        return warm_start_prior(
+            self.warmup_prior,
+            self._executed,
+            self._last_chunk,
+            self._last_chunk_executed,
+            self.horizon,
+        )
 
     def _check_step_obs(self, obs: Mapping[str, Any]) -> dict[str, np.ndarray]:
         if not isinstance(obs, Mapping):

@@ -1,19 +1,19 @@
-"""Environments: task registry, point-cloud observations, action chunks, experts."""
+"""Simulation only: the task registry, Meta-World and Adroit envs, point-cloud observations,
+action chunks, scripted experts and the GL backend choice (made when the first renderer is).
 
+Imports no other fastdp subpackage (only fastdp.errors).
+"""
+
+from fastdp.envs.chunk import ActionChunkWrapper
 from fastdp.envs.gl import configure_gl
-from fastdp.errors import FastDPError
-
-try:  # must run before anything imports mujoco
-    configure_gl()
-except FastDPError:
-    pass  # no GL library: reported as one clear line when a renderer is first created
-
-from fastdp.envs.chunk import ActionChunkWrapper  # noqa: E402
-from fastdp.envs.make import make_env, make_expert  # noqa: E402
-from fastdp.envs.pointcloud import PointCloudObservation  # noqa: E402
-from fastdp.envs.registry import TaskSpec, get_task, list_tasks  # noqa: E402
+from fastdp.envs.make import make_env, make_expert
+from fastdp.envs.pointcloud import FRAME_SIZE, NUM_POINTS, RENDER_SIZE, PointCloudObservation
+from fastdp.envs.registry import TaskSpec, get_task, list_tasks
 
 __all__ = [
+    "FRAME_SIZE",
+    "NUM_POINTS",
+    "RENDER_SIZE",
     "ActionChunkWrapper",
     "PointCloudObservation",
     "TaskSpec",

@@ -18,16 +18,14 @@ from __future__ import annotations
 import contextlib
 import io
 from dataclasses import dataclass
-from typing import TYPE_CHECKING, Any
+from typing import Any
 
 import gymnasium as gym
 import numpy as np
 
 from fastdp.errors import FastDPError
 
-if TYPE_CHECKING:
-    from fastdp.envs.registry import TaskSpec
-
+SUITE = "adroit"
 INSTALL_HINT = "pip install 'fastdp[adroit]'"
 CAMERA_NAME = "fixed"
 # Workspace box in world metres. The table top is the plane z = 0: z >= 5 mm drops it (the
@@ -105,26 +103,6 @@ ADROIT_TASKS: dict[str, AdroitTask] = {
         tuple(range(30)),  # qpos[:-6]
     ),
 }
-
-
-def adroit_task_specs() -> list[TaskSpec]:
-    """The registry entries `adroit/<door|hammer|pen|relocate>` (needs no gymnasium_robotics)."""
-    from fastdp.envs.registry import TaskSpec
-
-    return [
-        TaskSpec(
-            id=f"adroit/{task.name}",
-            suite="adroit",
-            name=task.name,
-            env_id=task.env_id,
-            action_dim=task.action_dim,
-            agent_pos_dim=AGENT_POS_DIM,
-            max_episode_steps=task.max_episode_steps,
-            expert=None,
-            default_camera=CAMERA_NAME,
-        )
-        for task in ADROIT_TASKS.values()
-    ]
 
 
 def adroit_task(name_or_id: str) -> AdroitTask:
@@ -297,39 +275,6 @@ class AdroitTaskEnv(gym.Wrapper):
         return obs, float(reward), bool(terminated), bool(truncated), info
 
 
-def _full_state_from_wrapper(env: gym.Env, _inner_obs: Any) -> np.ndarray:
+def adroit_full_state(env: gym.Env, _inner_obs: Any) -> np.ndarray:
+    """The restorable (full_state_dim,) float64 state vector of a wrapped AdroitTaskEnv."""
     return env.get_wrapper_attr("full_state")()
-
-
-def make_adroit_env(
-    spec: TaskSpec,
-    obs: str = "pointcloud",
-    num_points: int = 512,
-    camera: str | None = None,
-    image: bool = False,
-    use_rgb: bool = False,
-    sampler: str = "fps",
-    seed: int | None = None,
-    max_episode_steps: int | None = None,
-    render_size: int = 128,
-) -> gym.Env:
-    """Build `adroit/<name>` (see `fastdp.envs.make_env` for the arguments)."""
-    task = adroit_task(spec.name)
-    steps = task.max_episode_steps if max_episode_steps is None else int(max_episode_steps)
-    env = AdroitTaskEnv(task, max_episode_steps=steps, seed=seed)
-    if obs == "state":
-        return env
-    from fastdp.envs.pointcloud import PointCloudObservation
-
-    return PointCloudObservation(
-        env,
-        camera=camera or spec.default_camera,
-        num_points=num_points,
-        crop=(np.array(task.crop_low), np.array(task.crop_high)),
-        sampler=sampler,
-        use_rgb=use_rgb,
-        image=image,
-        render_size=render_size,
-        agent_pos_fn=adroit_agent_pos,
-        full_state_fn=_full_state_from_wrapper,
-    )

@@ -1,18 +1,21 @@
-"""Choose MuJoCo's OpenGL backend before mujoco is imported.
+"""Choose MuJoCo's OpenGL backend when fastdp makes its first renderer, not at import.
 
-MuJoCo reads `MUJOCO_GL` once, when `import mujoco` runs, so `configure_gl()` must run before
-anything imports mujoco (gymnasium's MuJoCo envs, metaworld). `fastdp.envs` calls it first thing.
-On Linux with `MUJOCO_GL` unset we pick EGL (headless, GPU or Mesa's llvmpipe), then OSMesa
-(software); if neither library loads, rendering cannot work and we say which packages to install.
+MuJoCo picks its GL context class once, when `mujoco.gl_context` is imported (by `import mujoco`),
+from `MUJOCO_GL`; unset, that is GLFW, which needs a display. fastdp imports mujoco long before it
+renders, so `prepare_gl()` (called by the point-cloud wrapper before its first `mujoco.Renderer`)
+sets `MUJOCO_GL` and, where mujoco has already read it, points `mujoco.gl_context.GLContext` at
+the chosen backend's class; a context made after that is the chosen backend's. On Linux with
+`MUJOCO_GL` unset we pick EGL (headless, GPU or Mesa's llvmpipe), then OSMesa (software); if
+neither library loads, rendering cannot work and we say which packages to install.
 """
 
 from __future__ import annotations
 
 import ctypes
 import ctypes.util
+import importlib
 import os
 import platform
-import sys
 from collections.abc import Callable
 
 from fastdp.errors import FastDPError
@@ -30,16 +33,11 @@ GL_HELP = (
 )
 
 
-_CHOSEN_TOO_LATE = False
+_PREPARED = False
 
 
 def gl_error_message(exc: BaseException) -> str:
     """One line for a renderer that could not be created, saying what to do."""
-    if _CHOSEN_TOO_LATE:
-        return (
-            "mujoco was imported before fastdp.envs with MUJOCO_GL unset, so it uses GLFW, "
-            "which needs a display; set MUJOCO_GL=egl (or import fastdp.envs first)"
-        )
     return f"{GL_HELP} ({type(exc).__name__}: {exc})"
 
 
@@ -77,14 +75,32 @@ def configure_gl(can_load: Callable[[tuple[str, ...]], bool] = _can_load) -> str
     chosen = os.environ.get("MUJOCO_GL")
     if chosen:
         return chosen
-    if "mujoco" in sys.modules:
-        # Too late to choose: mujoco has already picked its (GLFW) context class.
-        global _CHOSEN_TOO_LATE
-        _CHOSEN_TOO_LATE = True
-        return None
     for backend, (libraries, _package) in _BACKENDS.items():
         if can_load(libraries):
             os.environ["MUJOCO_GL"] = backend
             os.environ.setdefault("PYOPENGL_PLATFORM", backend)
             return backend
     raise FastDPError(GL_HELP)
+
+
+def prepare_gl() -> None:
+    """Before fastdp's first renderer: choose the backend and make mujoco's contexts use it.
+
+    Raises FastDPError (naming the packages) when no backend can be loaded; runs once.
+    """
+    global _PREPARED
+    if _PREPARED:
+        return
+    backend = configure_gl()
+    if backend in _BACKENDS:
+        from mujoco import gl_context
+
+        # mujoco chose its context class when it was imported, maybe with MUJOCO_GL unset
+        # (GLFW); the Renderer looks the class up on this module each time it makes a context
+        try:
+            chosen = importlib.import_module(f"mujoco.{backend}").GLContext
+        except (ImportError, AttributeError) as exc:
+            raise FastDPError(gl_error_message(exc)) from exc
+        if gl_context.GLContext is not chosen:
+            gl_context.GLContext = chosen
+    _PREPARED = True

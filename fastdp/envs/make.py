@@ -2,12 +2,15 @@
 
 from __future__ import annotations
 
+from collections.abc import Callable
+from typing import Any
+
 import gymnasium as gym
 import numpy as np
 
 from fastdp.envs import metaworld as mw
-from fastdp.envs.pointcloud import SAMPLERS, PointCloudObservation
-from fastdp.envs.registry import get_task
+from fastdp.envs.pointcloud import NUM_POINTS, RENDER_SIZE, SAMPLERS, PointCloudObservation
+from fastdp.envs.registry import TaskSpec, get_task
 from fastdp.errors import FastDPError
 
 OBS_TYPES = ("pointcloud", "state")
@@ -16,14 +19,14 @@ OBS_TYPES = ("pointcloud", "state")
 def make_env(
     task_id: str,
     obs: str = "pointcloud",
-    num_points: int = 512,
+    num_points: int = NUM_POINTS,
     camera: str | None = None,
     image: bool = False,
     use_rgb: bool = False,
     sampler: str = "fps",
     seed: int | None = None,
     max_episode_steps: int | None = None,
-    render_size: int = 128,
+    render_size: int = RENDER_SIZE,
 ) -> gym.Env:
     """A Gymnasium env for `task_id`.
 
@@ -39,36 +42,38 @@ def make_env(
     steps = spec.max_episode_steps if max_episode_steps is None else int(max_episode_steps)
     if steps < 1:
         raise FastDPError(f"max_episode_steps must be at least 1, got {steps}")
-    if spec.suite == "adroit":
-        from fastdp.envs.adroit import make_adroit_env
-
-        return make_adroit_env(
-            spec,
-            obs=obs,
-            num_points=num_points,
-            camera=camera,
-            image=image,
-            use_rgb=use_rgb,
-            sampler=sampler,
-            seed=seed,
-            max_episode_steps=steps,
-            render_size=render_size,
-        )
-    env = mw.MetaWorldTaskEnv(spec.env_id, max_episode_steps=steps, seed=seed)
+    env, crop, agent_pos_fn, full_state_fn = _state_env(spec, steps, seed)
     if obs == "state":
         return env
     return PointCloudObservation(
         env,
         camera=camera or spec.default_camera,
         num_points=num_points,
-        crop=(np.array(mw.CROP_LOW), np.array(mw.CROP_HIGH)),
+        crop=crop,
         sampler=sampler,
         use_rgb=use_rgb,
         image=image,
         render_size=render_size,
-        agent_pos_fn=mw.metaworld_agent_pos,
-        full_state_fn=mw.metaworld_full_state,
+        agent_pos_fn=agent_pos_fn,
+        full_state_fn=full_state_fn,
     )
+
+
+def _state_env(
+    spec: TaskSpec, steps: int, seed: int | None
+) -> tuple[gym.Env, tuple[np.ndarray, np.ndarray], Callable, Callable[[gym.Env, Any], np.ndarray]]:
+    """The suite's state env with what its point-cloud wrapper needs: crop box, agent_pos, state."""
+    if spec.suite == "adroit":
+        # imported here: the Adroit module is only needed (with its extra) for Adroit tasks
+        from fastdp.envs import adroit
+
+        task = adroit.adroit_task(spec.name)
+        env = adroit.AdroitTaskEnv(task, max_episode_steps=steps, seed=seed)
+        crop = (np.array(task.crop_low), np.array(task.crop_high))
+        return env, crop, adroit.adroit_agent_pos, adroit.adroit_full_state
+    env = mw.MetaWorldTaskEnv(spec.env_id, max_episode_steps=steps, seed=seed)
+    crop = (np.array(mw.CROP_LOW), np.array(mw.CROP_HIGH))
+    return env, crop, mw.metaworld_agent_pos, mw.metaworld_full_state
 
 
 def make_expert(task_id: str) -> mw.MetaWorldExpert:

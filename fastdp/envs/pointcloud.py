@@ -18,10 +18,14 @@ import gymnasium as gym
 import mujoco
 import numpy as np
 
-from fastdp.envs.gl import gl_error_message
+from fastdp.envs.gl import gl_error_message, prepare_gl
 from fastdp.errors import FastDPError
 
 SAMPLERS = ("fps", "uniform")
+# DP3's observation: 512 points from a 128x128 depth frame; RGB frames for videos are 256x256
+NUM_POINTS = 512
+RENDER_SIZE = 128
+FRAME_SIZE = 256
 
 # Renderers must be freed while the GL display is still up: at interpreter exit mujoco's own
 # __del__ runs too late and prints errors. MuJoCo registers the display's atexit teardown when
@@ -111,12 +115,12 @@ class PointCloudObservation(gym.Wrapper):
         self,
         env: gym.Env,
         camera: str | int,
-        num_points: int = 512,
+        num_points: int = NUM_POINTS,
         crop: tuple[np.ndarray, np.ndarray] | None = None,
         sampler: str = "fps",
         use_rgb: bool = False,
         image: bool = False,
-        render_size: int = 128,
+        render_size: int = RENDER_SIZE,
         agent_pos_fn: Callable[[gym.Env], np.ndarray] | None = None,
         full_state_fn: Callable[[gym.Env, Any], np.ndarray] | None = None,
     ):
@@ -175,6 +179,7 @@ class PointCloudObservation(gym.Wrapper):
             model = self.env.unwrapped.model
             model.vis.global_.offwidth = max(model.vis.global_.offwidth, width)
             model.vis.global_.offheight = max(model.vis.global_.offheight, height)
+            prepare_gl()  # the GL backend is chosen here, when fastdp first renders, not at import
             try:
                 renderer = mujoco.Renderer(model, height=height, width=width)
             except Exception as exc:  # no usable GL context: a system set-up problem
@@ -198,7 +203,7 @@ class PointCloudObservation(gym.Wrapper):
         renderer.update_scene(self.env.unwrapped.data, camera=self.camera_id)
         return renderer.render()
 
-    def render_rgb(self, width: int = 256, height: int = 256) -> np.ndarray:
+    def render_rgb(self, width: int = FRAME_SIZE, height: int = FRAME_SIZE) -> np.ndarray:
         """An RGB frame (height, width, 3) uint8 from the observation camera (videos, data show)."""
         return self._render(width, height, depth=False)
 

@@ -49,11 +49,23 @@ def _metaworld_specs() -> list[TaskSpec]:
 
 
 def _adroit_specs() -> list[TaskSpec]:
-    try:
-        from fastdp.envs.adroit import adroit_task_specs
-    except ImportError:  # the adroit module (or its optional extra) is not available
-        return []
-    return list(adroit_task_specs())
+    # the task list needs no gymnasium_robotics: fastdp.envs.adroit imports it only to build envs
+    from fastdp.envs import adroit
+
+    return [
+        TaskSpec(
+            id=f"{adroit.SUITE}/{task.name}",
+            suite=adroit.SUITE,
+            name=task.name,
+            env_id=task.env_id,
+            action_dim=task.action_dim,
+            agent_pos_dim=adroit.AGENT_POS_DIM,
+            max_episode_steps=task.max_episode_steps,
+            expert=None,
+            default_camera=adroit.CAMERA_NAME,
+        )
+        for task in adroit.ADROIT_TASKS.values()
+    ]
 
 
 @functools.lru_cache(maxsize=1)

@@ -1,5 +1,6 @@
-"""Closed-loop rollouts: the batched episode runner and `evaluate` (success, Wilson CI, latency,
-videos) for any chunk policy (PyTorch or ONNX).
+"""Closed-loop rollouts of any chunk policy (PyTorch or ONNX): the batched episode runner
+(`runner`), `evaluate` (`evaluate`), episode videos (`video`) and statistics: the Wilson interval
+of the success rate and policy-call latency (`stats`).
 
 May import fastdp.envs and fastdp.deploy (the warm-start prior rule).
 """

@@ -4,7 +4,6 @@ from __future__ import annotations
 
 import functools
 import json
-import math
 import time
 from collections.abc import Callable, Sequence
 from pathlib import Path
@@ -13,68 +12,11 @@ import gymnasium as gym
 import numpy as np
 
 from fastdp.errors import FastDPError
-from fastdp.rollout.runner import (
-    ChunkEnvFactory,
-    EpisodeResult,
-    PolicyCall,
-    run_episodes,
-    summarize_calls,
-)
+from fastdp.rollout.runner import ChunkEnvFactory, EpisodeResult, PolicyCall, run_episodes
+from fastdp.rollout.stats import latency_stats, wilson_interval
+from fastdp.rollout.video import VIDEO_SIZE, write_video
 
-Z_95 = 1.959963984540054  # standard normal quantile 0.975
-LATENCY_SKIP_CALLS = 3  # first policy calls (allocation, lazy init) left out of the latency stats
-VIDEO_FPS = 20
-VIDEO_SIZE = 256
-BORDER = 6
-
-
-def wilson_interval(successes: int, n: int, z: float = Z_95) -> tuple[float, float]:
-    """Wilson score interval for a binomial proportion; (0, 1) when n == 0."""
-    if n <= 0:
-        return 0.0, 1.0
-    p = successes / n
-    denom = 1.0 + z * z / n
-    center = (p + z * z / (2 * n)) / denom
-    half = z * math.sqrt(p * (1.0 - p) / n + z * z / (4 * n * n)) / denom
-    return max(0.0, center - half), min(1.0, center + half)
-
-
-def latency_stats(calls: list[PolicyCall], workers: int, skip: int = LATENCY_SKIP_CALLS) -> dict:
-    """p50/p95/mean/n of the policy call alone; also split into all-cold and all-warm calls."""
-    stats = summarize_calls(calls, skip)
-    kept = calls[skip:] if len(calls) > skip else calls
-    stats["batched"] = workers > 1  # with several workers one call serves several envs
-    stats["mean_batch"] = float(np.mean([c.batch for c in kept])) if kept else None
-    stats["cold"] = summarize_calls([c for c in kept if c.n_warm == 0], 0)
-    stats["warm"] = summarize_calls([c for c in kept if c.n_warm == c.batch], 0)
-    return stats
-
-
-def _annotate(frame: np.ndarray, step: int, success: bool) -> np.ndarray:
-    """A green (succeeded by now) or red border and a step counter on one RGB frame."""
-    from PIL import Image, ImageDraw
-
-    out = np.array(frame, dtype=np.uint8, copy=True)
-    color = (40, 200, 60) if success else (210, 40, 40)
-    out[:BORDER], out[-BORDER:], out[:, :BORDER], out[:, -BORDER:] = color, color, color, color
-    image = Image.fromarray(out)
-    draw = ImageDraw.Draw(image)
-    text = f"step {step}" + ("  success" if success else "")
-    left, top, right, bottom = draw.textbbox((BORDER + 3, BORDER + 2), text)
-    draw.rectangle((BORDER, BORDER, right + 3, bottom + 2), fill=(0, 0, 0))
-    draw.text((BORDER + 3, BORDER + 2), text, fill=(255, 255, 255))
-    return np.asarray(image)
-
-
-def write_video(result: EpisodeResult, path: Path, fps: int = VIDEO_FPS) -> Path:
-    """Encode an episode's recorded frames as an H.264 MP4 (imageio's ffmpeg)."""
-    import imageio.v2 as imageio
-
-    path.parent.mkdir(parents=True, exist_ok=True)
-    with imageio.get_writer(path, fps=fps, codec="libx264", quality=7, macro_block_size=1) as w:
-        for step, frame, success in result.frames:
-            w.append_data(_annotate(frame, step, success))
-    return path
+__all__ = ["check_env_fits", "check_policy_fits", "evaluate", "latency_stats", "wilson_interval"]
 
 
 def summarize(
@@ -254,36 +196,29 @@ class _progress_bar:
     """Context manager yielding `advance(result)`; a rich bar over episodes (or nothing)."""
 
     def __init__(self, enabled: bool, total: int, task_id: str):
-        self.enabled, self.total, self.task_id = enabled, total, task_id
-        self.n_success = self.done = 0
+        from fastdp.progress import ProgressBar, bar_column, count_column, elapsed_column
+
+        self.task_id, self.n_success, self.done = task_id, 0, 0
+        self._bar = ProgressBar(
+            "[progress.description]{task.description}",
+            bar_column(),
+            count_column(),
+            elapsed_column(),
+            description=f"eval {task_id}",
+            total=total,
+            enabled=enabled,
+        )
 
     def __enter__(self):
-        if not self.enabled:
-            return lambda result: None
-        from rich.progress import BarColumn, MofNCompleteColumn, Progress, TimeElapsedColumn
+        self._bar.start()
+        return self.advance
 
-        self._bar = Progress(
-            "[progress.description]{task.description}",
-            BarColumn(),
-            MofNCompleteColumn(),
-            TimeElapsedColumn(),
-            transient=False,
-        )
-        self._bar.__enter__()
-        self._task = self._bar.add_task(f"eval {self.task_id}", total=self.total)
-
-        def advance(result: EpisodeResult) -> None:
-            self.n_success += result.success
-            self.done += 1
-            self._bar.update(
-                self._task,
-                advance=1,
-                description=f"eval {self.task_id}: {self.n_success}/{self.done} succeeded",
-            )
-
-        return advance
+    def advance(self, result: EpisodeResult) -> None:
+        self.n_success += result.success
+        self.done += 1
+        description = f"eval {self.task_id}: {self.n_success}/{self.done} succeeded"
+        self._bar.update(advance=1, description=description)
 
     def __exit__(self, *exc):
-        if self.enabled:
-            self._bar.__exit__(*exc)
+        self._bar.stop()
         return False

@@ -22,13 +22,14 @@ import time
 import traceback
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
-from typing import Any
 
 import gymnasium as gym
 import numpy as np
 from gymnasium.vector import AsyncVectorEnv, AutoresetMode, SyncVectorEnv
 
-COLD, WARM = "cold", "warm"
+from fastdp.deploy.prior import warm_start_prior
+from fastdp.envs.chunk import ActionChunkWrapper
+from fastdp.envs.pointcloud import FRAME_SIZE
 
 
 # --------------------------------------------------------------------------- worker-side wrappers
@@ -47,7 +48,7 @@ class StepLog:
 class StepRecorder(gym.Wrapper):
     """Logs each env step (action, reward, success) and, when asked, an RGB frame per step."""
 
-    def __init__(self, env: gym.Env, frame_size: int = 256):
+    def __init__(self, env: gym.Env, frame_size: int = FRAME_SIZE):
         super().__init__(env)
         self.frame_size = frame_size
         self.record_frames = False
@@ -169,12 +170,10 @@ class ChunkEnvFactory:
     n_action_steps: int
     max_episode_steps: int
     video_seeds: Sequence[int] = ()
-    frame_size: int = 256
+    frame_size: int = FRAME_SIZE
     wrappers: Sequence[Callable[[gym.Env], gym.Env]] = ()
 
     def _build(self) -> tuple[gym.Env, StepRecorder]:
-        from fastdp.envs.chunk import ActionChunkWrapper
-
         env = self.make_base()
         for wrap in self.wrappers:
             env = wrap(env)
@@ -217,31 +216,19 @@ class PolicyCall:
 class EpisodeState:
     """Per-row bookkeeping for the episode being played: noise, executed actions, last chunk."""
 
-    def __init__(self, index: int, seed: int, horizon: int, n_action_steps: int):
+    def __init__(self, index: int, seed: int, horizon: int):
         self.result = EpisodeResult(index=index, seed=seed + index)
         self.rng = np.random.default_rng([seed, index])
         self.horizon = horizon
-        self.n_action_steps = n_action_steps
         self.executed: list[np.ndarray] = []  # every action executed so far, each (A,)
         self.last_chunk: np.ndarray | None = None  # (T_p, A)
         self.last_chunk_executed = 0
 
     def prior(self, kind: str) -> np.ndarray | None:
         """The warm-start prior (T_p, A), or None for the cold first chunk of the episode."""
-        if self.last_chunk is None or not self.executed:
-            return None
-        T_p = self.horizon
-        if kind == "history":  # actions executed at t-T_p .. t-1, front-padded with the earliest
-            past = np.stack(self.executed[-T_p:])  # (<=T_p, A)
-            pad = np.repeat(past[:1], T_p - len(past), axis=0)
-            return np.concatenate([pad, past], axis=0)
-        if kind == "plan":  # previous chunk shifted by what was executed, tail repeated
-            rest = self.last_chunk[self.last_chunk_executed :]
-            if len(rest) == 0:
-                rest = self.last_chunk[-1:]
-            pad = np.repeat(rest[-1:], T_p - len(rest), axis=0)
-            return np.concatenate([rest, pad], axis=0)
-        raise ValueError(f"unknown warm-start prior {kind!r}; expected 'history' or 'plan'")
+        return warm_start_prior(
+            kind, self.executed, self.last_chunk, self.last_chunk_executed, self.horizon
+        )
 
     def absorb(self, chunk: np.ndarray, log: StepLog) -> None:
         """Book the chunk just predicted and the env steps it produced."""
@@ -294,6 +281,90 @@ def _call_policy(policy, obs: dict, priors: list, noise: np.ndarray):
     return policy(obs, prior.astype(np.float32), noise, prior_mask=mask)
 
 
+class _Rollout:
+    """The runner's loop state: which episode each vector-env row plays, results, timed calls."""
+
+    def __init__(self, policy, envs, episodes: int, seed: int, workers: int, on_episode_end):
+        self.policy, self.envs = policy, envs
+        self.episodes, self.seed, self.workers = episodes, seed, workers
+        self.on_episode_end = on_episode_end
+        self.use_prior = bool(getattr(policy, "warmup", False))
+        self.prior_kind = getattr(policy, "warmup_prior", "history")
+        self.horizon = int(policy.horizon)
+        self.chunk_len = envs.single_action_space.shape[0]  # what one chunk-env step takes
+        self.action_dim = int(getattr(policy, "action_dim", envs.single_action_space.shape[-1]))
+        self.results: list[EpisodeResult] = []
+        self.calls: list[PolicyCall] = []
+        self.rows: list[EpisodeState | None] = [None] * workers
+        self.next_episode = 0
+        self.obs: dict[str, np.ndarray] = {}
+
+    def assign(self, mask: np.ndarray) -> None:
+        """Reset the masked rows into their next episodes (or leave them idle)."""
+        seeds: list[int | None] = [None] * self.workers
+        for r in np.flatnonzero(mask):
+            if self.next_episode < self.episodes:
+                self.rows[r] = EpisodeState(self.next_episode, self.seed, self.horizon)
+                seeds[r] = self.seed + self.next_episode
+                self.next_episode += 1
+            else:
+                self.rows[r] = None
+                mask[r] = False
+        if not mask.any():
+            return
+        new_obs, infos = self.envs.reset(seed=seeds, options={"reset_mask": mask.copy()})
+        for r in np.flatnonzero(mask):
+            self.rows[r].start(_info_at(infos, "step_log", r))
+            if (error := _info_at(infos, "error", r)) is not None:
+                self.finish(r, error)
+        self.obs = {k: v.copy() for k, v in new_obs.items()}
+
+    def finish(self, r: int, error: str | None = None) -> None:
+        state = self.rows[r]
+        if error is not None:  # a crashed episode counts as failed, whatever it reached
+            state.result.error = error
+            state.result.success, state.result.steps_to_success = False, None
+        self.results.append(state.result)
+        self.rows[r] = None
+        if self.on_episode_end is not None:
+            self.on_episode_end(state.result)
+
+    def refill(self) -> list[int]:
+        """Give idle rows their next episodes; the rows that play one now."""
+        # rows whose reset crashed were finished in assign(); refill them too
+        while (empty := np.array([s is None for s in self.rows])).any() and (
+            self.next_episode < self.episodes
+        ):
+            self.assign(empty)
+        return [r for r in range(self.workers) if self.rows[r] is not None]
+
+    def step(self, active: list[int]) -> None:
+        """One policy call for the active rows and one chunk-env step of every row."""
+        states = [self.rows[r] for r in active]
+        batch_obs = {k: v[active] for k, v in self.obs.items()}  # (B, T_o, ...)
+        priors = [s.prior(self.prior_kind) if self.use_prior else None for s in states]
+        noise = np.stack([s.rng.standard_normal((self.horizon, self.action_dim)) for s in states])
+        noise = noise.astype(np.float32)  # (B, T_p, A)
+        t0 = time.perf_counter()
+        chunks = np.asarray(_call_policy(self.policy, batch_obs, priors, noise), dtype=np.float32)
+        ms = (time.perf_counter() - t0) * 1e3
+        self.calls.append(PolicyCall(len(active), sum(p is not None for p in priors), ms))
+
+        actions = np.zeros((self.workers, self.chunk_len, chunks.shape[-1]), dtype=np.float32)
+        actions[active] = chunks[:, : self.chunk_len]
+        new_obs, _, terminated, truncated, infos = self.envs.step(actions)
+        self.obs = {k: v.copy() for k, v in new_obs.items()}
+        ended = np.zeros(self.workers, dtype=bool)
+        for i, r in enumerate(active):
+            self.rows[r].absorb(chunks[i], _info_at(infos, "step_log", r) or StepLog())
+            error = _info_at(infos, "error", r)
+            if error is not None or terminated[r] or truncated[r]:
+                self.finish(r, error)
+                ended[r] = True
+        if ended.any():
+            self.assign(ended)
+
+
 def run_episodes(
     policy,
     factory: ChunkEnvFactory,
@@ -311,98 +382,13 @@ def run_episodes(
     if seed < 0:
         raise ValueError("seed must be >= 0")
     workers = max(1, min(workers, episodes))
-    use_prior = bool(getattr(policy, "warmup", False))
-    prior_kind = getattr(policy, "warmup_prior", "history")
-    horizon, n_action_steps = int(policy.horizon), int(policy.n_action_steps)
     envs = make_vector_env(factory, workers)
     try:
-        chunk_len = envs.single_action_space.shape[0]  # what one ActionChunkWrapper step takes
-        action_dim = int(getattr(policy, "action_dim", envs.single_action_space.shape[-1]))
-        results: list[EpisodeResult] = []
-        calls: list[PolicyCall] = []
-        rows: list[EpisodeState | None] = [None] * workers
-        next_episode = 0
-
-        def assign(mask: np.ndarray) -> None:
-            """Reset the masked rows into their next episodes (or leave them idle)."""
-            nonlocal next_episode, obs
-            seeds: list[int | None] = [None] * workers
-            for r in np.flatnonzero(mask):
-                if next_episode < episodes:
-                    rows[r] = EpisodeState(next_episode, seed, horizon, n_action_steps)
-                    seeds[r] = seed + next_episode
-                    next_episode += 1
-                else:
-                    rows[r] = None
-                    mask[r] = False
-            if not mask.any():
-                return
-            new_obs, infos = envs.reset(seed=seeds, options={"reset_mask": mask.copy()})
-            for r in np.flatnonzero(mask):
-                state = rows[r]
-                state.start(_info_at(infos, "step_log", r))
-                if (error := _info_at(infos, "error", r)) is not None:
-                    finish(r, error)
-            obs = {k: v.copy() for k, v in new_obs.items()}
-
-        def finish(r: int, error: str | None = None) -> None:
-            state = rows[r]
-            if error is not None:  # a crashed episode counts as failed, whatever it reached
-                state.result.error = error
-                state.result.success, state.result.steps_to_success = False, None
-            results.append(state.result)
-            rows[r] = None
-            if on_episode_end is not None:
-                on_episode_end(state.result)
-
-        obs: dict[str, np.ndarray] = {}
-        assign(np.ones(workers, dtype=bool))
-        while True:
-            # rows whose reset crashed were finished in assign(); refill them first
-            while (empty := np.array([s is None for s in rows])).any() and next_episode < episodes:
-                assign(empty)
-            active = [r for r in range(workers) if rows[r] is not None]
-            if not active:
-                break
-            states = [rows[r] for r in active]
-            batch_obs = {k: v[active] for k, v in obs.items()}  # (B, T_o, ...)
-            priors = [s.prior(prior_kind) if use_prior else None for s in states]
-            noise = np.stack([s.rng.standard_normal((horizon, action_dim)) for s in states])
-            noise = noise.astype(np.float32)  # (B, T_p, A)
-            t0 = time.perf_counter()
-            chunks = np.asarray(_call_policy(policy, batch_obs, priors, noise), dtype=np.float32)
-            ms = (time.perf_counter() - t0) * 1e3
-            calls.append(PolicyCall(len(active), sum(p is not None for p in priors), ms))
-
-            actions = np.zeros((workers, chunk_len, chunks.shape[-1]), dtype=np.float32)
-            actions[active] = chunks[:, :chunk_len]
-            new_obs, _, terminated, truncated, infos = envs.step(actions)
-            obs = {k: v.copy() for k, v in new_obs.items()}
-            ended = np.zeros(workers, dtype=bool)
-            for i, r in enumerate(active):
-                log = _info_at(infos, "step_log", r) or StepLog()
-                rows[r].absorb(chunks[i], log)
-                error = _info_at(infos, "error", r)
-                if error is not None or terminated[r] or truncated[r]:
-                    finish(r, error)
-                    ended[r] = True
-            if ended.any():
-                assign(ended)
-        results.sort(key=lambda res: res.index)
-        return results, calls
+        rollout = _Rollout(policy, envs, episodes, seed, workers, on_episode_end)
+        rollout.assign(np.ones(workers, dtype=bool))
+        while active := rollout.refill():
+            rollout.step(active)
+        rollout.results.sort(key=lambda res: res.index)
+        return rollout.results, rollout.calls
     finally:
         envs.close()
-
-
-def summarize_calls(calls: list[PolicyCall], skip: int = 3) -> dict[str, Any]:
-    """Latency of the policy call alone: p50/p95/mean over calls after the first `skip`."""
-    kept = calls[skip:] if len(calls) > skip else calls
-    ms = np.array([c.ms for c in kept], dtype=np.float64)
-    if ms.size == 0:
-        return {"p50": None, "p95": None, "mean": None, "n": 0}
-    return {
-        "p50": float(np.percentile(ms, 50)),
-        "p95": float(np.percentile(ms, 95)),
-        "mean": float(ms.mean()),
-        "n": int(ms.size),
-    }

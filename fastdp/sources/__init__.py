@@ -1,4 +1,5 @@
-"""Writers of datasets: expert collection in simulation and the Minari (D4RL) import.
+"""Writers of datasets: expert collection in simulation (`collect`) and the Minari (D4RL) import
+(`minari`), both into the zarr replay buffer of fastdp.data.
 
 May import fastdp.envs and fastdp.data.
 """

@@ -1,4 +1,5 @@
-"""The fused Mamba-block custom op for onnxruntime (`fastdp_ops.c`), built on first use.
+"""The fused Mamba-block custom op for onnxruntime (`fastdp_ops.c`), built on first use; and
+fastdp's cache directory (`fastdp_cache_dir`), where the op library and optimized graphs live.
 
 `fastdp export --fused-scan` writes graphs whose Mamba blocks call one `ai.fastdp::MambaInner`
 node each (causal conv, x/dt projections, selective scan, gate: everything between in_proj and
@@ -32,9 +33,10 @@ CFLAGS = (
 )  # fmt: skip
 
 
-def _default_dir() -> Path:
+def fastdp_cache_dir(name: str) -> Path:
+    """fastdp's cache directory `name` (`$XDG_CACHE_HOME/fastdp/<name>`, else under ~/.cache)."""
     base = os.environ.get("XDG_CACHE_HOME") or Path.home() / ".cache"
-    return Path(base) / "fastdp" / "ops"
+    return Path(base) / "fastdp" / name
 
 
 def uses_scan_op(model_path: str | Path) -> bool:
@@ -49,7 +51,7 @@ def library_path(cache_dir: str | Path | None = None) -> Path:
     key = hashlib.sha256(
         source + " ".join((compiler, *CFLAGS, platform.machine(), platform.node())).encode()
     ).hexdigest()[:16]
-    directory = Path(cache_dir) if cache_dir is not None else _default_dir()
+    directory = Path(cache_dir) if cache_dir is not None else fastdp_cache_dir("ops")
     library = directory / f"libfastdp_scan-{key}.so"
     if library.is_file():
         return library
