@@ -7,7 +7,8 @@ from pathlib import Path
 
 import typer
 from rich.console import Console
-from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn
+
+from fastdp.progress import ProgressBar, bar_column, count_column, elapsed_column, text_column
 
 
 def collect_command(
@@ -72,34 +73,34 @@ def collect_command(
         max_episode_steps=max_episode_steps,
     )
     console = Console()
-    columns = (
-        TextColumn("[bold]{task.description}"),
-        BarColumn(),
-        MofNCompleteColumn(),
-        TextColumn("kept [green]{task.fields[kept]}[/] failed [red]{task.fields[failed]}[/]"),
-        TextColumn("{task.fields[rate]:.0f} steps/s"),
-        TimeElapsedColumn(),
+    bar = ProgressBar(
+        text_column("[bold]{task.description}"),
+        bar_column(),
+        count_column(),
+        text_column("kept [green]{task.fields[kept]}[/] failed [red]{task.fields[failed]}[/]"),
+        text_column("{task.fields[rate]:.0f} steps/s"),
+        elapsed_column(),
+        description=spec.id,
+        total=episodes,
+        console=console,
+        kept=0,
+        failed=0,
+        rate=0.0,
     )
-    progress = Progress(*columns, console=console, transient=False)
-    bar = progress.add_task(spec.id, total=episodes, kept=0, failed=0, rate=0.0)
 
-    def show(p) -> None:
-        if not progress.live.is_started:  # only once checks passed and work began
-            progress.start()
-        progress.update(
-            bar, completed=min(p.kept, episodes), kept=p.kept, failed=p.failed, rate=p.steps_per_s
+    def show(p) -> None:  # the first call comes once checks passed and work began
+        bar.update(
+            completed=min(p.kept, episodes), kept=p.kept, failed=p.failed, rate=p.steps_per_s
         )
 
     try:
-        result = collect(config, on_progress=show)
+        with bar:
+            result = collect(config, on_progress=show)
     except KeyboardInterrupt:
-        progress.stop()
         console.print(
             f"[yellow]stopped[/]: {out} holds the complete episodes so far; continue with --resume"
         )
         raise
-    finally:
-        progress.stop()
     console.print(
         f"[green]saved[/] {result.kept} episodes ({result.failed} failed attempts) to {out}  "
         f"[{result.steps / max(result.elapsed_s, 1e-9):.0f} env steps/s]"

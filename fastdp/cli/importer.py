@@ -6,7 +6,8 @@ from pathlib import Path
 
 import typer
 from rich.console import Console
-from rich.progress import BarColumn, Progress, TextColumn, TimeElapsedColumn
+
+from fastdp.progress import ProgressBar, bar_column, elapsed_column, text_column
 
 import_app = typer.Typer(
     help="Import recorded demonstrations into fastdp's zarr layout (point clouds by state replay).",
@@ -41,40 +42,37 @@ def minari_command(
 
     console = Console()
     counts = {"kept": 0, "failed": 0, "unrestorable": 0, "steps": 0}
-    progress = Progress(
-        TextColumn("[bold]import[/]"),
-        BarColumn(),
-        TextColumn("{task.completed}/{task.total} kept, {task.fields[failed]} unsuccessful,"),
-        TextColumn("{task.fields[unrestorable]} unrestorable, {task.fields[rate]} steps/s"),
-        TimeElapsedColumn(),
+    bar = ProgressBar(
+        text_column("[bold]import[/]"),
+        bar_column(),
+        text_column("{task.completed}/{task.total} kept, {task.fields[failed]} unsuccessful,"),
+        text_column("{task.fields[unrestorable]} unrestorable, {task.fields[rate]} steps/s"),
+        elapsed_column(),
+        description="import",
         console=console,
+        failed=0,
+        unrestorable=0,
+        rate="-",
     )
-    bar = None
-
-    def on_start(total: int) -> None:
-        nonlocal bar
-        progress.start()
-        bar = progress.add_task("import", total=total, failed=0, unrestorable=0, rate="-")
 
     def on_episode(outcome: EpisodeOutcome) -> None:
         counts[outcome.status] += 1
         if outcome.status == "kept":
             counts["steps"] += outcome.steps
         elif outcome.status == "unrestorable":
-            progress.console.print(
+            bar.print(
                 f"[yellow]skipped[/] source episode {outcome.source_id}: "
                 f"cannot be restored ({outcome.reason})"
             )
-        elapsed = progress.tasks[bar].elapsed or 0.0
-        progress.update(
-            bar,
+        elapsed = bar.elapsed
+        bar.update(
             completed=counts["kept"],
             failed=counts["failed"],
             unrestorable=counts["unrestorable"],
             rate=f"{counts['steps'] / elapsed:.0f}" if elapsed > 0 else "-",
         )
 
-    try:
+    with bar:
         result = import_minari(
             source,
             task,
@@ -85,12 +83,9 @@ def minari_command(
             num_points=num_points,
             camera=camera,
             image=image,
-            on_start=on_start,
+            on_start=lambda total: bar.start(total=total),
             on_episode=on_episode,
         )
-    finally:
-        if bar is not None:
-            progress.stop()
 
     console.print(
         f"wrote [bold]{result.path}[/]: {result.n_kept} episodes, {result.n_steps} steps from "
