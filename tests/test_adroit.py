@@ -6,8 +6,6 @@ actions; a wrapper puts `env.get_env_state()` into the info, as Minari's D4RL da
 
 from __future__ import annotations
 
-import sys
-
 import mujoco
 import numpy as np
 import pytest
@@ -15,6 +13,7 @@ import pytest
 pytest.importorskip("gymnasium_robotics", reason="the adroit extra is not installed")
 
 import gymnasium as gym  # noqa: E402
+from helpers import run_cli  # noqa: E402
 
 from fastdp.data import ReplayBuffer  # noqa: E402
 from fastdp.envs import get_task, list_tasks, make_env  # noqa: E402
@@ -294,16 +293,6 @@ def test_only_success_keeps_the_successful_episode(minari_folder, tmp_path):
 # -- bad input: one line, exit code 2 ----------------------------------------------------------
 
 
-def _run_cli(monkeypatch, capsys, *args) -> tuple[int, str, str]:
-    from fastdp.cli.main import main
-
-    monkeypatch.setattr(sys, "argv", ["fastdp", *args])
-    with pytest.raises(SystemExit) as exit_info:
-        main()
-    captured = capsys.readouterr()
-    return exit_info.value.code, captured.out, captured.err
-
-
 @pytest.mark.parametrize(
     ("source", "task", "message"),
     [
@@ -317,7 +306,7 @@ def test_bad_input_is_one_line_and_exit_2(
     minari_folder, tmp_path, monkeypatch, capsys, source, task, message
 ):
     out = tmp_path / "out.zarr"
-    code, _, err = _run_cli(
+    code, _, err = run_cli(
         monkeypatch, capsys, "import", "minari", source, "--task", task, "--out", str(out)
     )
     assert code == 2

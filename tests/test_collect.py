@@ -10,21 +10,11 @@ import time
 from pathlib import Path
 
 import numpy as np
+from helpers import run_cli
 
-from fastdp.cli.main import main
 from fastdp.data import ReplayBuffer
 
 KEYS = ["action", "full_state", "point_cloud", "state"]
-
-
-def run_cli(monkeypatch, *args: str) -> int:
-    """Run `fastdp ARGS` in-process; return the exit code."""
-    monkeypatch.setattr(sys, "argv", ["fastdp", *map(str, args)])
-    try:
-        main()
-    except SystemExit as exc:
-        return int(exc.code or 0)
-    return 0
 
 
 def short(out, *extra) -> list[str]:
@@ -54,10 +44,11 @@ def assert_same(a: dict, b: dict) -> None:
         np.testing.assert_array_equal(a[key], b[key], err_msg=key)
 
 
-def test_collect_keeps_successful_expert_episodes(tmp_path, monkeypatch):
+def test_collect_keeps_successful_expert_episodes(tmp_path, monkeypatch, capsys):
     out = tmp_path / "assembly.zarr"
-    code = run_cli(
+    code, _, err = run_cli(
         monkeypatch,
+        capsys,
         "collect",
         "metaworld/assembly",
         "--episodes",
@@ -83,9 +74,9 @@ def test_collect_keeps_successful_expert_episodes(tmp_path, monkeypatch):
     assert attrs["fastdp_version"]
 
 
-def test_image_option_stores_camera_frames(tmp_path, monkeypatch):
+def test_image_option_stores_camera_frames(tmp_path, monkeypatch, capsys):
     out = tmp_path / "img.zarr"
-    assert run_cli(monkeypatch, *short(out, "--episodes", "1", "--image")) == 0
+    assert run_cli(monkeypatch, capsys, *short(out, "--episodes", "1", "--image"))[0] == 0
     img = ReplayBuffer.open(out)["img"]
     assert img.shape == (12, 128, 128, 3) and img.dtype == np.uint8 and img.std() > 10
 
@@ -93,8 +84,9 @@ def test_image_option_stores_camera_frames(tmp_path, monkeypatch):
 def test_attempt_bound_stops_with_a_clear_message(tmp_path, monkeypatch, capsys):
     out = tmp_path / "fail.zarr"
     # 12 steps are far too few for the expert to reach: every attempt fails.
-    code = run_cli(
+    code, _, err = run_cli(
         monkeypatch,
+        capsys,
         "collect",
         "metaworld/assembly",
         "--episodes",
@@ -109,31 +101,31 @@ def test_attempt_bound_stops_with_a_clear_message(tmp_path, monkeypatch, capsys)
         "2",
     )
     assert code == 2
-    assert "only 0 of 1 episodes succeeded within 2 attempts" in capsys.readouterr().err
+    assert "only 0 of 1 episodes succeeded within 2 attempts" in err
     buffer = ReplayBuffer.open(out)
     assert buffer.n_episodes == 0 and buffer.attrs["next_attempt"] == 2
 
 
-def test_same_seed_bit_identical_any_workers_and_resume(tmp_path, monkeypatch):
-    assert run_cli(monkeypatch, *short(tmp_path / "a.zarr", "--episodes", "3", "--seed", "5")) == 0
-    assert (
-        run_cli(
-            monkeypatch,
-            *short(tmp_path / "b.zarr", "--episodes", "3", "--seed", "5", "--workers", "2"),
-        )
-        == 0
-    )
+def test_same_seed_bit_identical_any_workers_and_resume(tmp_path, monkeypatch, capsys):
+    a_args = short(tmp_path / "a.zarr", "--episodes", "3", "--seed", "5")
+    assert run_cli(monkeypatch, capsys, *a_args)[0] == 0
+    b_args = short(tmp_path / "b.zarr", "--episodes", "3", "--seed", "5", "--workers", "2")
+    assert run_cli(monkeypatch, capsys, *b_args)[0] == 0
     a = arrays(tmp_path / "a.zarr")
     assert a["episode_ends"].tolist() == [12, 24, 36]
     assert_same(a, arrays(tmp_path / "b.zarr"))
     # Episodes differ from each other (new placement per attempt) and from another seed.
     assert not np.array_equal(a["full_state"][0], a["full_state"][12])
-    assert run_cli(monkeypatch, *short(tmp_path / "c.zarr", "--episodes", "1", "--seed", "6")) == 0
+    c_args = short(tmp_path / "c.zarr", "--episodes", "1", "--seed", "6")
+    assert run_cli(monkeypatch, capsys, *c_args)[0] == 0
     assert not np.array_equal(a["full_state"][0], arrays(tmp_path / "c.zarr")["full_state"][0])
     # Collect 1, then resume to 3: the same dataset as collecting 3 at once.
     d = tmp_path / "d.zarr"
-    assert run_cli(monkeypatch, *short(d, "--episodes", "1", "--seed", "5")) == 0
-    assert run_cli(monkeypatch, *short(d, "--episodes", "3", "--seed", "5", "--resume")) == 0
+    assert run_cli(monkeypatch, capsys, *short(d, "--episodes", "1", "--seed", "5"))[0] == 0
+    assert (
+        run_cli(monkeypatch, capsys, *short(d, "--episodes", "3", "--seed", "5", "--resume"))[0]
+        == 0
+    )
     assert_same(a, arrays(d))
     assert (
         ReplayBuffer.open(d).attrs["episode_seeds"]
@@ -143,20 +135,25 @@ def test_same_seed_bit_identical_any_workers_and_resume(tmp_path, monkeypatch):
 
 def test_existing_output_unknown_task_and_bad_resume_exit_2(tmp_path, monkeypatch, capsys):
     out = tmp_path / "x.zarr"
-    assert run_cli(monkeypatch, *short(out, "--episodes", "1")) == 0
+    assert run_cli(monkeypatch, capsys, *short(out, "--episodes", "1"))[0] == 0
     before = arrays(out)
-    assert run_cli(monkeypatch, *short(out, "--episodes", "2")) == 2
-    assert "already exists; pass --resume" in capsys.readouterr().err
+    code, _, err = run_cli(monkeypatch, capsys, *short(out, "--episodes", "2"))
+    assert code == 2
+    assert "already exists; pass --resume" in err
     assert_same(before, arrays(out))  # untouched
-    assert (
-        run_cli(monkeypatch, *short(out, "--episodes", "2", "--resume", "--num-points", "32")) == 2
+    code, _, err = run_cli(
+        monkeypatch, capsys, *short(out, "--episodes", "2", "--resume", "--num-points", "32")
     )
-    assert "collected with num_points=64" in capsys.readouterr().err
+    assert code == 2
+    assert "collected with num_points=64" in err
     assert_same(before, arrays(out))
-    assert run_cli(monkeypatch, "collect", "metaworld/asembly", "--out", tmp_path / "y.zarr") == 2
-    assert "did you mean: metaworld/assembly" in capsys.readouterr().err
+    code, _, err = run_cli(
+        monkeypatch, capsys, "collect", "metaworld/asembly", "--out", tmp_path / "y.zarr"
+    )
+    assert code == 2
+    assert "did you mean: metaworld/assembly" in err
     assert not (tmp_path / "y.zarr").exists()
-    assert run_cli(monkeypatch, *short(out, "--episodes", "1", "--overwrite")) == 0
+    assert run_cli(monkeypatch, capsys, *short(out, "--episodes", "1", "--overwrite"))[0] == 0
     assert_same(before, arrays(out))  # same seed again
 
 
@@ -168,7 +165,7 @@ def _running(pid: str) -> bool:
         return False
 
 
-def test_kill_leaves_complete_episodes_and_resume_finishes(tmp_path, monkeypatch):
+def test_kill_leaves_complete_episodes_and_resume_finishes(tmp_path, monkeypatch, capsys):
     out = tmp_path / "killed.zarr"
     args = short(out, "--episodes", "40", "--seed", "2")
     proc = subprocess.Popen(
@@ -200,16 +197,21 @@ def test_kill_leaves_complete_episodes_and_resume_finishes(tmp_path, monkeypatch
     for key in buffer.keys():
         assert len(buffer[key]) == buffer.episode_ends[-1]
     assert (
-        run_cli(monkeypatch, *short(out, "--episodes", str(n + 2), "--seed", "2", "--resume")) == 0
+        run_cli(
+            monkeypatch, capsys, *short(out, "--episodes", str(n + 2), "--seed", "2", "--resume")
+        )[0]
+        == 0
     )
     fresh = tmp_path / "fresh.zarr"
-    assert run_cli(monkeypatch, *short(fresh, "--episodes", str(n + 2), "--seed", "2")) == 0
+    assert (
+        run_cli(monkeypatch, capsys, *short(fresh, "--episodes", str(n + 2), "--seed", "2"))[0] == 0
+    )
     assert_same(arrays(fresh), arrays(out))
 
 
-def test_resume_after_kill_between_commit_and_attributes(tmp_path, monkeypatch):
+def test_resume_after_kill_between_commit_and_attributes(tmp_path, monkeypatch, capsys):
     out = tmp_path / "lag.zarr"
-    assert run_cli(monkeypatch, *short(out, "--episodes", "2", "--seed", "3")) == 0
+    assert run_cli(monkeypatch, capsys, *short(out, "--episodes", "2", "--seed", "3"))[0] == 0
     expected = arrays(out)
     buffer = ReplayBuffer.open(out, mode="a")
     attrs = buffer.attrs
@@ -222,10 +224,13 @@ def test_resume_after_kill_between_commit_and_attributes(tmp_path, monkeypatch):
             "next_attempt": 1,
         }
     )
-    assert run_cli(monkeypatch, *short(out, "--episodes", "3", "--seed", "3", "--resume")) == 0
+    assert (
+        run_cli(monkeypatch, capsys, *short(out, "--episodes", "3", "--seed", "3", "--resume"))[0]
+        == 0
+    )
     resumed = ReplayBuffer.open(out)
     assert resumed.attrs["episode_attempts"] == [0, 1, 2]
     straight = tmp_path / "straight.zarr"
-    assert run_cli(monkeypatch, *short(straight, "--episodes", "3", "--seed", "3")) == 0
+    assert run_cli(monkeypatch, capsys, *short(straight, "--episodes", "3", "--seed", "3"))[0] == 0
     assert_same(arrays(straight), arrays(out))
     np.testing.assert_array_equal(arrays(out)["action"][:24], expected["action"])

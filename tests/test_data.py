@@ -4,11 +4,11 @@ from __future__ import annotations
 
 import json
 
-import numcodecs
 import numpy as np
 import pytest
 import torch
 import zarr
+from helpers import write_dp3_zarr
 
 from fastdp.data import LimitsNormalizer, PointCloudDataset, ReplayBuffer, SequenceSampler
 from fastdp.data.dataset import split_episodes
@@ -25,25 +25,12 @@ def make_episode(length: int, start: int = 0, n_points: int = 16, channels: int 
     }
 
 
-def write_dp3_zarr(path, lengths, zarr_format=2, keys=("point_cloud", "state", "action")):
-    """A buffer written straight with zarr's API in DP3's layout (what DP3's own code writes)."""
-    root = zarr.open_group(str(path), mode="w", zarr_format=zarr_format)
-    data, meta = root.create_group("data"), root.create_group("meta")
-    episodes = [make_episode(n, int(sum(lengths[:i]))) for i, n in enumerate(lengths)]
-    if zarr_format == 2:
-        compressor = numcodecs.Blosc(cname="zstd", clevel=3, shuffle=numcodecs.Blosc.SHUFFLE)
-    else:
-        compressor = zarr.codecs.BloscCodec(cname="zstd", clevel=3, shuffle="shuffle")
-    for key in keys:
-        value = np.concatenate([ep[key] for ep in episodes])
-        array = data.create_array(
-            key, shape=value.shape, chunks=(100, *value.shape[1:]), dtype="float32",
-            compressors=compressor,
-        )  # fmt: skip
-        array[:] = value
-    ends = meta.create_array("episode_ends", shape=(len(lengths),), dtype="int64")
-    ends[:] = np.cumsum(lengths)
-    return path
+def dp3_episodes(lengths, keys=("point_cloud", "state", "action")) -> list[dict]:
+    """`make_episode`s laid end to end, so that their values count the buffer's steps."""
+    starts = np.cumsum([0, *lengths[:-1]])
+    return [
+        {k: make_episode(n, int(s))[k] for k in keys} for n, s in zip(lengths, starts, strict=True)
+    ]
 
 
 # ----------------------------------------------------------------------------- sampler
@@ -242,7 +229,9 @@ def test_interrupted_first_append_leaves_an_empty_valid_buffer(tmp_path):
 
 @pytest.mark.parametrize("zarr_format", [2, 3])
 def test_reads_zarr_written_directly_in_dp3_layout(tmp_path, zarr_format):
-    path = write_dp3_zarr(tmp_path / "dp3.zarr", [6, 4], zarr_format=zarr_format)
+    path = write_dp3_zarr(
+        tmp_path / "dp3.zarr", dp3_episodes([6, 4]), zarr_format=zarr_format, compress_ends=False
+    )
     rb = ReplayBuffer.open(path)
     assert (rb.n_episodes, rb.n_steps, rb.zarr_format) == (2, 10, zarr_format)
     assert rb.attrs == {}
@@ -270,7 +259,7 @@ def test_reads_zarr_written_directly_in_dp3_layout(tmp_path, zarr_format):
     ],
 )
 def test_open_errors_are_one_clear_line(tmp_path, damage, message):
-    path = write_dp3_zarr(tmp_path / "dp3.zarr", [6, 4])
+    path = write_dp3_zarr(tmp_path / "dp3.zarr", dp3_episodes([6, 4]), compress_ends=False)
     if damage == "missing":
         path = tmp_path / "nothing.zarr"
     elif damage == "not_zarr":
@@ -291,12 +280,16 @@ def test_open_errors_are_one_clear_line(tmp_path, damage, message):
 
 
 def test_truncated_chunk_and_missing_key_errors(tmp_path):
-    path = write_dp3_zarr(tmp_path / "dp3.zarr", [6, 4])
+    path = write_dp3_zarr(tmp_path / "dp3.zarr", dp3_episodes([6, 4]), compress_ends=False)
     chunk = path / "data" / "point_cloud" / "0.0.0"
     chunk.write_bytes(chunk.read_bytes()[:20])
     with pytest.raises(FastDPError, match=r"data/point_cloud is corrupt"):
         PointCloudDataset(path)
-    path = write_dp3_zarr(tmp_path / "nostate.zarr", [6, 4], keys=("point_cloud", "action"))
+    path = write_dp3_zarr(
+        tmp_path / "nostate.zarr",
+        dp3_episodes([6, 4], keys=("point_cloud", "action")),
+        compress_ends=False,
+    )
     with pytest.raises(FastDPError, match=r"has no data/state \(it has: action, point_cloud\)"):
         PointCloudDataset(path)
 

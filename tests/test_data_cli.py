@@ -3,13 +3,11 @@
 from __future__ import annotations
 
 import re
-import sys
 
 import matplotlib.image
-import numcodecs
 import numpy as np
 import pytest
-import zarr
+from helpers import run_cli, write_dp3_zarr
 from typer.testing import CliRunner
 
 from fastdp.cli import main as cli_main
@@ -18,10 +16,8 @@ from fastdp.data import ReplayBuffer
 runner = CliRunner()
 
 
-def write_dp3_zarr(path, with_img=False, keys=("point_cloud", "state", "action")):
+def dp3_file(path, with_img=False, keys=("point_cloud", "state", "action")):
     """Two episodes (30 + 20 steps) written with zarr's format-2 API in DP3's layout."""
-    root = zarr.open_group(str(path), mode="w", zarr_format=2)
-    data, meta = root.create_group("data"), root.create_group("meta")
     rng = np.random.default_rng(0)
     steps = 50
     # A 'table' plane at z = 0 and a 'block' above it, so the picture has something to show.
@@ -34,30 +30,13 @@ def write_dp3_zarr(path, with_img=False, keys=("point_cloud", "state", "action")
     }
     if with_img:
         values["img"] = rng.integers(0, 255, (steps, 32, 32, 3), dtype=np.uint8)
-    compressor = numcodecs.Blosc(cname="zstd", clevel=3, shuffle=numcodecs.Blosc.SHUFFLE)
-    for key in keys + (("img",) if with_img else ()):
-        value = values[key] if key == "img" else values[key].astype(np.float32)
-        array = data.create_array(
-            key, shape=value.shape, chunks=(100, *value.shape[1:]), dtype=value.dtype,
-            compressors=compressor,
-        )  # fmt: skip
-        array[:] = value
-    ends = meta.create_array("episode_ends", shape=(2,), dtype="int64", compressors=compressor)
-    ends[:] = [30, 50]
-    return path
-
-
-def run_main(monkeypatch, capsys, *args):
-    """Run the console-script entry (`fastdp ...`), which turns FastDPError into exit code 2."""
-    monkeypatch.setattr(sys, "argv", ["fastdp", *map(str, args)])
-    with pytest.raises(SystemExit) as info:
-        cli_main.main()
-    captured = capsys.readouterr()
-    return info.value.code, captured.out, captured.err
+    keys = keys + (("img",) if with_img else ())
+    episodes = [{k: values[k][:30] for k in keys}, {k: values[k][30:] for k in keys}]
+    return write_dp3_zarr(path, episodes)
 
 
 def test_info_on_a_dp3_format2_file(tmp_path):
-    path = write_dp3_zarr(tmp_path / "dp3.zarr")
+    path = dp3_file(tmp_path / "dp3.zarr")
     result = runner.invoke(cli_main.app, ["data", "info", str(path)])
     assert result.exit_code == 0, result.output
     out = result.output
@@ -90,7 +69,7 @@ def test_info_shows_fastdp_provenance_and_skips_ranges_when_asked(tmp_path):
 
 @pytest.mark.parametrize("damage", ["missing", "not_zarr", "bad_zarray", "truncated_chunk"])
 def test_info_bad_input_exits_2_with_one_line(tmp_path, monkeypatch, capsys, damage):
-    path = write_dp3_zarr(tmp_path / "dp3.zarr")
+    path = dp3_file(tmp_path / "dp3.zarr")
     if damage == "missing":
         path = tmp_path / "nothing.zarr"
     elif damage == "not_zarr":
@@ -101,15 +80,15 @@ def test_info_bad_input_exits_2_with_one_line(tmp_path, monkeypatch, capsys, dam
     elif damage == "truncated_chunk":
         chunk = path / "data" / "action" / "0.0"
         chunk.write_bytes(chunk.read_bytes()[:10])
-    code, out, err = run_main(monkeypatch, capsys, "data", "info", path)
+    code, out, err = run_cli(monkeypatch, capsys, "data", "info", path)
     assert code == 2
     assert out == "" and err.startswith("error: ") and err.count("\n") == 1, err
     assert "Traceback" not in err
 
 
 def test_show_writes_a_png_with_the_camera_image_beside_the_cloud(tmp_path):
-    plain = write_dp3_zarr(tmp_path / "plain.zarr")
-    with_img = write_dp3_zarr(tmp_path / "img.zarr", with_img=True)
+    plain = dp3_file(tmp_path / "plain.zarr")
+    with_img = dp3_file(tmp_path / "img.zarr", with_img=True)
     pictures = {}
     for name, path in (("plain", plain), ("img", with_img)):
         out = tmp_path / f"{name}.png"
@@ -126,15 +105,15 @@ def test_show_writes_a_png_with_the_camera_image_beside_the_cloud(tmp_path):
 
 
 def test_show_bad_episode_and_missing_key(tmp_path, monkeypatch, capsys):
-    path = write_dp3_zarr(tmp_path / "dp3.zarr")
-    code, _, err = run_main(monkeypatch, capsys, "data", "show", path, "--episode", "5",
+    path = dp3_file(tmp_path / "dp3.zarr")
+    code, _, err = run_cli(monkeypatch, capsys, "data", "show", path, "--episode", "5",
                             "--out", tmp_path / "x.png")  # fmt: skip
     assert code == 2 and "episode 5 out of range" in err and "has 2 episodes" in err
-    code, _, err = run_main(monkeypatch, capsys, "data", "show", path, "--step", "30",
+    code, _, err = run_cli(monkeypatch, capsys, "data", "show", path, "--step", "30",
                             "--out", tmp_path / "x.png")  # fmt: skip
     assert code == 2 and "episode 0 has 30 steps" in err
-    no_cloud = write_dp3_zarr(tmp_path / "nocloud.zarr", keys=("state", "action"))
-    code, _, err = run_main(monkeypatch, capsys, "data", "show", no_cloud, "--out",
+    no_cloud = dp3_file(tmp_path / "nocloud.zarr", keys=("state", "action"))
+    code, _, err = run_cli(monkeypatch, capsys, "data", "show", no_cloud, "--out",
                             tmp_path / "x.png")  # fmt: skip
     assert code == 2 and "has no data/point_cloud" in err
     assert not (tmp_path / "x.png").exists()

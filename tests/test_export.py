@@ -11,6 +11,7 @@ import numpy as np
 import onnx
 import pytest
 import torch
+from helpers import run_cli
 from typer.testing import CliRunner
 
 from fastdp.data.normalizer import LimitsNormalizer
@@ -346,29 +347,20 @@ def test_cli_exports_a_saved_run(tmp_path):
     assert read_metadata(out)["warmup"] == "false" and not onnx_policy(out).warmup
 
 
-def _main_exit(monkeypatch, capsys, *args) -> tuple[int, str]:
-    from fastdp.cli.main import main
-
-    monkeypatch.setattr(sys, "argv", ["fastdp", *map(str, args)])
-    with pytest.raises(SystemExit) as info:
-        main()
-    return info.value.code, capsys.readouterr().err
-
-
 def test_cli_user_errors_exit_2(tmp_path, monkeypatch, capsys):
-    code, err = _main_exit(
+    code, _, err = run_cli(
         monkeypatch, capsys, "export", tmp_path / "nope", "--out", tmp_path / "p.onnx"
     )
     assert code == 2 and "no such run or checkpoint" in err
     policy = make_policy("mamba")
     policy.save_pretrained(tmp_path / "ckpt")
-    code, err = _main_exit(
+    code, _, err = run_cli(
         monkeypatch, capsys, "export", tmp_path / "ckpt", "--out", tmp_path / "p.txt"
     )
     assert code == 2 and "must be a .onnx file" in err
-    code, err = _main_exit(monkeypatch, capsys, "export", tmp_path / "ckpt", "--opset", "11")
+    code, _, err = run_cli(monkeypatch, capsys, "export", tmp_path / "ckpt", "--opset", "11")
     assert code == 2 and "--opset must be in 17.." in err
-    code, err = _main_exit(monkeypatch, capsys, "export", tmp_path / "ckpt", "--steps", "0")
+    code, _, err = run_cli(monkeypatch, capsys, "export", tmp_path / "ckpt", "--steps", "0")
     assert code == 2 and "num_steps must be in" in err
     not_onnx = tmp_path / "junk.onnx"
     not_onnx.write_text("junk")

@@ -12,11 +12,11 @@ import sys
 import time
 from pathlib import Path
 
-import numcodecs
 import numpy as np
 import pytest
 import torch
 import zarr
+from helpers import run_cli, write_dp3_zarr
 from safetensors.torch import load_file
 from typer.testing import CliRunner
 
@@ -249,43 +249,17 @@ def test_nan_in_data_stops_with_clear_error_and_keeps_last_checkpoint(tmp_path):
 # --------------------------------------------------------------------------- CLI
 
 
-def write_dp3_zarr(path: Path, episode_lengths=(15, 12)) -> Path:
-    """A replay buffer written the way DP3 writes one (zarr format 2, its keys and chunks)."""
+def dp3_episodes(episode_lengths=(15, 12)) -> list[dict]:
+    """Synthetic episodes cut to `episode_lengths`, for a buffer written the way DP3 writes one."""
     episodes = list(synthetic_episodes(len(episode_lengths), max(episode_lengths)))
-    episodes = [
-        {k: v[:n] for k, v in e.items()} for e, n in zip(episodes, episode_lengths, strict=True)
-    ]
-    root = zarr.open_group(str(path), mode="w", zarr_format=2)
-    data, meta = root.create_group("data"), root.create_group("meta")
-    blosc = numcodecs.Blosc(cname="zstd", clevel=3, shuffle=numcodecs.Blosc.SHUFFLE)
-    for key in ("point_cloud", "state", "action"):
-        value = np.concatenate([e[key] for e in episodes]).astype(np.float32)
-        array = data.create_array(
-            key, shape=value.shape, chunks=(100, *value.shape[1:]), dtype="float32",
-            compressors=blosc,
-        )  # fmt: skip
-        array[:] = value
-    full_state = np.zeros((sum(episode_lengths), 7), np.float32)  # extra DP3 key, unused
-    data.create_array("full_state", shape=full_state.shape, dtype="float32")[:] = full_state
-    ends = np.cumsum(episode_lengths).astype(np.int64)
-    meta.create_array("episode_ends", shape=ends.shape, dtype="int64", compressors=blosc)[:] = ends
-    return path
+    keys = ("point_cloud", "state", "action")
+    return [{k: e[k][:n] for k in keys} for e, n in zip(episodes, episode_lengths, strict=True)]
 
 
 def cli(*args: str):
     from fastdp.cli.main import app
 
     return CliRunner().invoke(app, [str(a) for a in args])
-
-
-def cli_exit_code(args, capsys, monkeypatch) -> tuple[int, str]:
-    """Run the console entry point (`fastdp.cli.main.main`): (exit code, stderr)."""
-    from fastdp.cli.main import main
-
-    monkeypatch.setattr(sys, "argv", ["fastdp", *map(str, args)])
-    with pytest.raises(SystemExit) as exc:
-        main()
-    return exc.value.code, capsys.readouterr().err
 
 
 @pytest.fixture(scope="module")
@@ -297,7 +271,9 @@ def tiny_config_file(tmp_path_factory) -> Path:
 
 
 def test_cli_trains_a_dp3_layout_zarr_and_config_file_reproduces(tmp_path, tiny_config_file):
-    data = write_dp3_zarr(tmp_path / "dp3.zarr")
+    episodes = dp3_episodes()
+    full_state = np.zeros((sum(len(e["action"]) for e in episodes), 7), np.float32)  # unused key
+    data = write_dp3_zarr(tmp_path / "dp3.zarr", episodes, extra={"full_state": full_state})
     run = tmp_path / "run"
     result = cli("train", data, "--out", run, "--config", tiny_config_file, "--epochs", 2,
                  "--no-progress")  # fmt: skip
@@ -316,7 +292,7 @@ def test_cli_trains_a_dp3_layout_zarr_and_config_file_reproduces(tmp_path, tiny_
 def test_cli_bad_input_is_one_line_and_exit_2(dataset, tmp_path, tiny_config_file, capsys,
                                               monkeypatch):  # fmt: skip
     def check(args, message):
-        code, err = cli_exit_code(args, capsys, monkeypatch)
+        code, _, err = run_cli(monkeypatch, capsys, *args)
         assert code == 2, err
         assert message in err and "Traceback" not in err and len(err.strip().splitlines()) <= 2
 

@@ -39,13 +39,7 @@ def _root(
 
 
 for _name in _COMMAND_MODULES:
-    try:
-        _module = importlib.import_module(f"fastdp.cli.{_name}")
-    except ModuleNotFoundError as exc:  # a command module not written yet
-        if exc.name != f"fastdp.cli.{_name}":
-            raise
-        continue
-    _module.register(app)
+    importlib.import_module(f"fastdp.cli.{_name}").register(app)
 
 
 def main() -> None:

@@ -20,6 +20,7 @@ from pathlib import Path
 
 import numpy as np
 
+from fastdp.envs.pointcloud import NUM_POINTS, RENDER_SIZE
 from fastdp.errors import FastDPError
 
 # Attributes that must match for --resume to continue a dataset.
@@ -41,7 +42,7 @@ class CollectConfig:
     task: str
     episodes: int
     out: Path
-    num_points: int = 512
+    num_points: int = NUM_POINTS
     seed: int = 0
     camera: str | None = None
     image: bool = False
@@ -171,7 +172,7 @@ def _provenance(config: CollectConfig, spec, camera: str, steps: int) -> dict:
         "keep_failures": config.keep_failures,
         "max_episode_steps": steps,
         "sampler": "fps",
-        "render_size": 128,
+        "render_size": RENDER_SIZE,
         "agent_pos": "end-effector xyz, right pad xyz, left pad xyz",
         "episode_seeds": [],
         "episode_attempts": [],
@@ -230,10 +231,39 @@ def collect(
     Raises FastDPError for user mistakes (unknown task, existing output, bad numbers) and when
     the attempt bound is reached before enough episodes succeeded (the kept ones stay saved).
     """
-    from fastdp.data import ReplayBuffer
     from fastdp.envs.registry import get_task
 
     spec = get_task(config.task)
+    max_attempts = _check_config(config, spec)
+    steps_per_episode = config.max_episode_steps or spec.max_episode_steps
+    camera = config.camera or spec.default_camera
+    config = CollectConfig(**{**asdict(config), "task": spec.id, "out": Path(config.out)})
+    buffer = _open_buffer(config, _provenance(config, spec, camera, steps_per_episode))
+    ledger = _Ledger(buffer, config, on_progress)
+    ledger.report()
+    if ledger.kept < config.episodes:
+        run = _run_serial if config.workers == 1 else _run_parallel
+        run(config, ledger.next_attempt, max_attempts, lambda: ledger.kept, ledger.commit)
+    result = CollectResult(
+        config.out,
+        ledger.kept,
+        ledger.failed,
+        ledger.next_attempt,
+        ledger.steps,
+        ledger.elapsed_s(),
+        ledger.seeds,
+    )
+    if ledger.kept < config.episodes:
+        raise FastDPError(
+            f"only {ledger.kept} of {config.episodes} episodes succeeded within {max_attempts} "
+            f"attempts; {config.out} holds the {ledger.kept} kept episodes (pass --resume with a "
+            "larger --max-attempts)"
+        )
+    return result
+
+
+def _check_config(config: CollectConfig, spec) -> int:
+    """FastDPError for numbers and flags that cannot work; returns the attempt bound."""
     if spec.expert is None:
         raise FastDPError(f"task '{spec.id}' has no scripted expert to collect with")
     if config.episodes < 1:
@@ -249,78 +279,79 @@ def collect(
         raise FastDPError(
             f"--max-attempts ({max_attempts}) is below --episodes ({config.episodes})"
         )
-    steps_per_episode = config.max_episode_steps or spec.max_episode_steps
-    camera = config.camera or spec.default_camera
-    config = CollectConfig(**{**asdict(config), "task": spec.id, "out": Path(config.out)})
-    attrs = _provenance(config, spec, camera, steps_per_episode)
+    return max_attempts
+
+
+def _open_buffer(config: CollectConfig, attrs: dict):
+    """The replay buffer to append to: resumed, or new (after one env was built successfully)."""
+    from fastdp.data import ReplayBuffer
 
     out = config.out
     if config.resume and out.exists():
-        buffer = _open_for_resume(config, attrs)
-    elif out.exists() and not config.overwrite:
+        return _open_for_resume(config, attrs)
+    if out.exists() and not config.overwrite:
         raise FastDPError(
             f"{out} already exists; pass --resume to continue it or --overwrite to replace it"
         )
-    else:
-        # Build one env first so that a bad camera or missing GL fails before anything is written.
-        env, expert = _make_worker(config)
-        env.close()
-        buffer = ReplayBuffer.create(out, attrs=attrs, overwrite=config.overwrite)
+    # Build one env first so that a bad camera or missing GL fails before anything is written.
+    env, _expert = _make_worker(config)
+    env.close()
+    return ReplayBuffer.create(out, attrs=attrs, overwrite=config.overwrite)
 
-    battrs = buffer.attrs
-    seeds, attempts = list(battrs["episode_seeds"]), list(battrs["episode_attempts"])
-    success_flags = list(battrs["episode_success"])
-    next_attempt = int(battrs["next_attempt"])
-    resumed_from = buffer.n_episodes
-    # failed = attempts whose expert did not succeed, whether or not they were kept
-    kept, steps = buffer.n_episodes, 0
-    failed = next_attempt - kept + sum(flag is False for flag in success_flags)
-    start = time.perf_counter()
 
-    def report() -> None:
-        if on_progress is not None:
-            on_progress(
+class _Ledger:
+    """The counters and provenance lists of a collection, committed episode by episode."""
+
+    def __init__(self, buffer, config: CollectConfig, on_progress):
+        self.buffer, self.config, self.on_progress = buffer, config, on_progress
+        attrs = buffer.attrs
+        self.seeds, self.attempts = list(attrs["episode_seeds"]), list(attrs["episode_attempts"])
+        self.success_flags = list(attrs["episode_success"])
+        self.next_attempt = int(attrs["next_attempt"])
+        self.resumed_from = buffer.n_episodes
+        # failed = attempts whose expert did not succeed, whether or not they were kept
+        self.kept, self.steps = buffer.n_episodes, 0
+        self.failed = (
+            self.next_attempt - self.kept + sum(flag is False for flag in self.success_flags)
+        )
+        self.start = time.perf_counter()
+
+    def elapsed_s(self) -> float:
+        return time.perf_counter() - self.start
+
+    def report(self) -> None:
+        if self.on_progress is not None:
+            self.on_progress(
                 CollectProgress(
-                    kept, failed, config.episodes, steps, time.perf_counter() - start, resumed_from
+                    self.kept,
+                    self.failed,
+                    self.config.episodes,
+                    self.steps,
+                    self.elapsed_s(),
+                    self.resumed_from,
                 )
             )
 
-    def commit(attempt: int, episode: dict[str, np.ndarray], success: bool) -> None:
-        nonlocal kept, failed, steps, next_attempt
-        steps += len(episode["action"])
-        next_attempt = attempt + 1
-        if success or config.keep_failures:
-            buffer.append_episode(episode)
-            seeds.append(attempt_seed(config.seed, attempt))
-            attempts.append(attempt)
-            success_flags.append(bool(success))
-            kept += 1
-        failed += not success
-        buffer.update_attrs(
+    def commit(self, attempt: int, episode: dict[str, np.ndarray], success: bool) -> None:
+        """Book one finished attempt (appending its episode when kept) and report progress."""
+        self.steps += len(episode["action"])
+        self.next_attempt = attempt + 1
+        if success or self.config.keep_failures:
+            self.buffer.append_episode(episode)
+            self.seeds.append(attempt_seed(self.config.seed, attempt))
+            self.attempts.append(attempt)
+            self.success_flags.append(bool(success))
+            self.kept += 1
+        self.failed += not success
+        self.buffer.update_attrs(
             {
-                "episode_seeds": seeds,
-                "episode_attempts": attempts,
-                "episode_success": success_flags,
-                "next_attempt": next_attempt,
+                "episode_seeds": self.seeds,
+                "episode_attempts": self.attempts,
+                "episode_success": self.success_flags,
+                "next_attempt": self.next_attempt,
             }
         )
-        report()
-
-    report()
-    if kept < config.episodes:
-        if config.workers == 1:
-            _run_serial(config, next_attempt, max_attempts, lambda: kept, commit)
-        else:
-            _run_parallel(config, next_attempt, max_attempts, lambda: kept, commit)
-    result = CollectResult(
-        out, kept, failed, next_attempt, steps, time.perf_counter() - start, seeds
-    )
-    if kept < config.episodes:
-        raise FastDPError(
-            f"only {kept} of {config.episodes} episodes succeeded within {max_attempts} attempts; "
-            f"{out} holds the {kept} kept episodes (pass --resume with a larger --max-attempts)"
-        )
-    return result
+        self.report()
 
 
 def _run_serial(config, first_attempt, max_attempts, kept, commit) -> None:

@@ -23,10 +23,17 @@ from typing import Any
 import numpy as np
 
 from fastdp.data.replay_buffer import ReplayBuffer
+from fastdp.envs import NUM_POINTS, get_task, make_env
+from fastdp.envs.adroit import (
+    ADROIT_TASKS,
+    INSTALL_HINT,
+    AdroitTask,
+    adroit_agent_pos,
+    adroit_task,
+)
 from fastdp.errors import FastDPError
 
 RESTORE_TOLERANCE = 1e-4  # max abs difference of a restored observation from the recorded one
-INSTALL_HINT = "pip install 'fastdp[adroit]'"
 
 
 @dataclass
@@ -110,8 +117,6 @@ def load_minari_dataset(source: str) -> Any:
 
 def check_dataset_task(dataset: Any, task: Any, label: str) -> None:
     """FastDPError unless `dataset` was recorded on the task's env with its action size."""
-    from fastdp.envs.adroit import ADROIT_TASKS
-
     spec = dataset.env_spec
     env_id = getattr(spec, "id", None)
     if env_id is None:
@@ -167,8 +172,6 @@ def replay_episode(
     Returns the episode arrays (point_cloud, state, action, full_state[, img]) and the largest
     observation difference seen; raises EpisodeRestoreError when a step does not reproduce.
     """
-    from fastdp.envs.adroit import adroit_agent_pos
-
     states = episode_states(episode.infos, task)
     if states is None:
         raise EpisodeRestoreError("it has no recorded simulator states")
@@ -244,7 +247,7 @@ def import_minari(
     episodes: int | None = None,
     only_success: bool = True,
     overwrite: bool = False,
-    num_points: int = 512,
+    num_points: int = NUM_POINTS,
     camera: str | None = None,
     image: bool = False,
     seed: int = 0,
@@ -260,9 +263,6 @@ def import_minari(
     `on_start(n)` is called once the input is checked, with the number of episodes to expect,
     and `on_episode` after each source episode.
     """
-    from fastdp.envs import get_task, make_env
-    from fastdp.envs.adroit import adroit_task
-
     spec = get_task(task_id)
     if spec.suite != "adroit":
         raise FastDPError(f"importing Minari datasets supports the adroit tasks, not {spec.id}")
@@ -270,41 +270,11 @@ def import_minari(
         raise FastDPError(f"--episodes must be at least 1, got {episodes}")
     task = adroit_task(spec.name)
     dataset = load_minari_dataset(source)
-    label = f"Minari dataset {dataset.id}"
-    check_dataset_task(dataset, task, label)
-    if dataset.total_episodes == 0:
-        raise FastDPError(f"{label} has no episodes")
-    first = dataset[0]
-    if episode_states(first.infos, task) is None:
-        raise FastDPError(_no_states_message(label, task, first.infos))
-    if only_success and episode_success(first) is None:
-        raise FastDPError(
-            f"{label} does not record info['success']; pass --keep-failures to import every episode"
-        )
+    _check_source(dataset, task, only_success)
 
     env = make_env(spec.id, num_points=num_points, camera=camera, image=image, seed=seed)
-    camera_name = env.get_wrapper_attr("camera")
-    buffer = ReplayBuffer.create(
-        out,
-        attrs={
-            "task": spec.id,
-            "source": "minari",
-            "source_dataset": dataset.id,
-            "source_path": str(resolve_minari_source(source)),
-            "env_id": task.env_id,
-            "camera": camera_name,
-            "num_points": num_points,
-            "crop": [list(task.crop_low), list(task.crop_high)],
-            "render_size": env.get_wrapper_attr("render_size"),
-            "sampler": env.get_wrapper_attr("sampler"),
-            "agent_pos": "24 hand joint angles (DP3's Adroit agent_pos)",
-            "full_state": "qpos, qvel, " + ", ".join(key for key, _ in task.state_layout[2:]),
-            "seed": seed,
-            "expert": None,
-            "only_success": only_success,
-        },
-        overwrite=overwrite,
-    )
+    attrs = _provenance(spec.id, task, dataset, source, env, num_points, seed, only_success)
+    buffer = ReplayBuffer.create(out, attrs=attrs, overwrite=overwrite)
     result = ImportResult(path=Path(out), dataset_id=dataset.id)
     kept_ids: list[int] = []
 
@@ -323,32 +293,81 @@ def import_minari(
         for episode in _episodes(dataset):
             if episodes is not None and result.n_kept >= episodes:
                 break
-            result.n_read += 1
-            source_id = int(episode.id)
-            success = bool(episode_success(episode))
-            outcome = EpisodeOutcome(source_id, "kept", len(episode.actions), success)
-            if only_success and not success:
-                outcome.status = "failed"
-                result.n_failed += 1
-            else:
-                env.reset(seed=seed + source_id)  # seeds the uniform sampler; state is restored
-                try:
-                    arrays, outcome.max_obs_error = replay_episode(
-                        env, task, episode, image=image, tolerance=tolerance
-                    )
-                except EpisodeRestoreError as exc:
-                    outcome.status, outcome.reason = "unrestorable", str(exc)
-                    result.unrestorable.append(outcome)
-                else:
-                    buffer.append_episode(arrays)
-                    kept_ids.append(source_id)
-                    record_provenance()  # which source episode each stored one is
-                    result.n_kept += 1
-                    result.n_steps += outcome.steps
-                    result.max_obs_error = max(result.max_obs_error, outcome.max_obs_error)
+            outcome, arrays = _import_episode(
+                env, task, episode, only_success, seed, image, tolerance, result
+            )
+            if arrays is not None:
+                buffer.append_episode(arrays)
+                kept_ids.append(outcome.source_id)
+                record_provenance()  # which source episode each stored one is
             if on_episode is not None:
                 on_episode(outcome)
     finally:
         record_provenance()
         env.close()
     return result
+
+
+def _check_source(dataset: Any, task: AdroitTask, only_success: bool) -> None:
+    """FastDPError unless the dataset is of `task`, has episodes and records what we need."""
+    label = f"Minari dataset {dataset.id}"
+    check_dataset_task(dataset, task, label)
+    if dataset.total_episodes == 0:
+        raise FastDPError(f"{label} has no episodes")
+    first = dataset[0]
+    if episode_states(first.infos, task) is None:
+        raise FastDPError(_no_states_message(label, task, first.infos))
+    if only_success and episode_success(first) is None:
+        raise FastDPError(
+            f"{label} does not record info['success']; pass --keep-failures to import every episode"
+        )
+
+
+def _provenance(
+    task_id: str, task: AdroitTask, dataset: Any, source: str, env, num_points, seed, only_success
+) -> dict:
+    """The attributes of the output dataset: where it came from and how it was rendered."""
+    return {
+        "task": task_id,
+        "source": "minari",
+        "source_dataset": dataset.id,
+        "source_path": str(resolve_minari_source(source)),
+        "env_id": task.env_id,
+        "camera": env.get_wrapper_attr("camera"),
+        "num_points": num_points,
+        "crop": [list(task.crop_low), list(task.crop_high)],
+        "render_size": env.get_wrapper_attr("render_size"),
+        "sampler": env.get_wrapper_attr("sampler"),
+        "agent_pos": "24 hand joint angles (DP3's Adroit agent_pos)",
+        "full_state": "qpos, qvel, " + ", ".join(key for key, _ in task.state_layout[2:]),
+        "seed": seed,
+        "expert": None,
+        "only_success": only_success,
+    }
+
+
+def _import_episode(
+    env, task: AdroitTask, episode: Any, only_success, seed, image, tolerance, result: ImportResult
+) -> tuple[EpisodeOutcome, dict[str, np.ndarray] | None]:
+    """Replay one source episode; its outcome (counted in `result`) and arrays if it is kept."""
+    result.n_read += 1
+    source_id = int(episode.id)
+    success = bool(episode_success(episode))
+    outcome = EpisodeOutcome(source_id, "kept", len(episode.actions), success)
+    if only_success and not success:
+        outcome.status = "failed"
+        result.n_failed += 1
+        return outcome, None
+    env.reset(seed=seed + source_id)  # seeds the uniform sampler; the state is restored
+    try:
+        arrays, outcome.max_obs_error = replay_episode(
+            env, task, episode, image=image, tolerance=tolerance
+        )
+    except EpisodeRestoreError as exc:
+        outcome.status, outcome.reason = "unrestorable", str(exc)
+        result.unrestorable.append(outcome)
+        return outcome, None
+    result.n_kept += 1
+    result.n_steps += outcome.steps
+    result.max_obs_error = max(result.max_obs_error, outcome.max_obs_error)
+    return outcome, arrays
