@@ -3,7 +3,7 @@ presets, and where the FastDP step's time goes.
 
     .venv/bin/python benchmarks/train_throughput.py --threads 2 --out docs/train_throughput.md
 
-The step timed is `fastdp.training.train.train_step` (what `fastdp train` runs) on batches from
+The step timed is `fastdp.training.step.train_step` (what `fastdp train` runs) on batches from
 `PointCloudDataset.get_batch`, with Meta-World shapes (512 points, agent_pos 9, action 4) from a
 synthetic replay buffer (the values do not change the cost). Each configuration runs `--warmup`
 untimed steps, then `--steps` timed ones; the table gives the median step.
@@ -31,8 +31,7 @@ from fastdp.data import ReplayBuffer
 from fastdp.data.dataset import PointCloudDataset
 from fastdp.policy.config import UNET_SMALL_DOWN_DIMS, PolicyConfig
 from fastdp.training.ema import EMA
-from fastdp.training.setup import LossModule
-from fastdp.training.train import lr_lambda, train_step
+from fastdp.training.step import LossModule, lr_lambda, train_step
 
 SHAPES = {"action_dim": 4, "agent_pos_dim": 9, "num_points": 512, "point_dim": 3}
 CONFIGS = {

@@ -20,7 +20,7 @@ from test_train import TINY_POLICY, write_dataset  # noqa: E402
 # Each rank trains through the library entry point and reports a digest of its final weights.
 RANK_SCRIPT = """
 import hashlib, json, os, sys
-from fastdp.training.train import TrainConfig, train
+from fastdp.training import TrainConfig, train
 config = TrainConfig(epochs=3, batch_size=4, lr=1e-3, lr_warmup_steps=2, checkpoint_every=2,
                      device="cpu", threads=1)
 result = train(sys.argv[1], sys.argv[2], json.loads(sys.argv[3]), config, progress=False)

@@ -21,9 +21,10 @@ from safetensors.torch import load_file
 from typer.testing import CliRunner
 
 from fastdp.errors import FastDPError
-from fastdp.training import run_io
+from fastdp.training import TrainConfig, run_io, train
 from fastdp.training.ema import EMA
-from fastdp.training.train import TrainConfig, epoch_shard, lr_lambda, protocol_score, train
+from fastdp.training.loop import epoch_shard, protocol_score
+from fastdp.training.step import lr_lambda
 
 # A policy small enough that an epoch of the tiny dataset takes milliseconds.
 TINY_POLICY = {
@@ -173,7 +174,7 @@ def test_resume_continues_bit_for_bit(dataset, tmp_path):
 
 KILL_SCRIPT = """
 import sys
-from fastdp.training.train import TrainConfig, train
+from fastdp.training import TrainConfig, train
 train(sys.argv[1], sys.argv[2], {policy!r}, TrainConfig(epochs=100000, batch_size=8,
       checkpoint_every=1, device="cpu", threads=1), progress=False)
 """
@@ -362,3 +363,43 @@ def test_evaluating_needs_a_task(dataset, tmp_path):
     with pytest.raises(FastDPError, match="names no task; pass --env"):
         train(dataset, tmp_path / "run", TINY_POLICY, tiny_config(eval_every=1), progress=False)
     assert not (tmp_path / "run").exists()  # nothing written before the checks pass
+
+
+def test_training_puts_torch_thread_count_back(dataset, tmp_path):
+    before = torch.get_num_threads()
+    torch.set_num_threads(2)
+    try:
+        train(dataset, tmp_path / "run", TINY_POLICY, tiny_config(epochs=1), progress=False)
+        assert torch.get_num_threads() == 2  # the run used threads=1 only while it trained
+    finally:
+        torch.set_num_threads(before)
+
+
+def test_importing_fastdp_training_is_cheap_and_exports_train():
+    code = (
+        "import sys, fastdp.training as t; cheap = 'torch' not in sys.modules; "
+        "from fastdp.training import TrainConfig, train; "
+        "print(cheap, callable(train), TrainConfig().epochs)"
+    )
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True)
+    assert out.stdout.split() == ["True", "True", "3000"]
+
+
+def test_progress_display_prints_log_lines_with_or_without_the_bar():
+    import io
+
+    from rich.console import Console
+
+    from fastdp.training.display import TrainProgress
+
+    for enabled in (False, True):
+        log = io.StringIO()
+        with TrainProgress(enabled, Console(file=log, width=120), 0, 2, 3) as bar:
+            for _ in range(3):
+                bar.advance(1, 0.25, 1e-4, 64.0)
+            bar.print("epoch 1/2  step 3")
+        text = log.getvalue()
+        assert "epoch 1/2  step 3" in text
+        # the bar's last state stays on screen: loss, lr, samples/s, ETA
+        shown = ["loss 0.2500  lr 1.0e-04", "64 samples/s", "ETA"]
+        assert all(part in text for part in shown) == enabled

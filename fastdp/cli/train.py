@@ -35,7 +35,7 @@ def _read_config_file(path: Path) -> dict:
 def _configs(base: dict, policy_flags: dict, train_flags: dict):
     """(policy fields, TrainConfig): `base` sections with the flags given explicitly on top."""
     from fastdp.policy.config import UNET_SMALL_DOWN_DIMS, PolicyConfig
-    from fastdp.training.train import TrainConfig
+    from fastdp.training import TrainConfig
 
     policy = dict(base.get("policy", {}))
     preset = policy_flags.pop("unet_preset")
@@ -75,115 +75,113 @@ def _print_summary(console: Console, summary: dict) -> None:
     console.print(table)
 
 
-def register(app: typer.Typer) -> None:
-    @app.command("train")
-    def train_command(
-        dataset: Path = typer.Argument(..., help="Replay buffer (zarr, DP3 layout) to train on."),
-        out: Path = typer.Option(..., "--out", "-o", help="Run directory to write."),
-        backbone: str = typer.Option(
-            None, help="Denoiser: mamba (FastDP) or unet. (default: mamba)"
-        ),
-        unet_preset: str = typer.Option(
-            None,
-            help="UNet down dims: full 512-1024-2048 (255M) or small 184-368-736 (35.7M, near "
-            "the paper's 35.5M). (default: full)",
-        ),
-        epochs: int = typer.Option(None, help="Epochs to plan the run over. (default: 3000)"),
-        batch_size: int = typer.Option(
-            None, help="Batch size, per process under torchrun. (default: 128)"
-        ),
-        lr: float = typer.Option(None, help="AdamW learning rate. (default: 1e-4)"),
-        num_points: int = typer.Option(
-            None,
-            help="Points per cloud; fewer than stored: FPS. (default: all stored)",
-        ),
-        seed: int = typer.Option(None, help="Seed of model init, batches and noise. (default: 0)"),
-        device: str = typer.Option(None, help="auto, cpu or cuda. (default: auto)"),
-        resume: bool = typer.Option(False, "--resume", help="Continue RUN from its latest."),
-        config: Path = typer.Option(
-            None, help="A saved config.json (or run dir) to start from; flags given override it."
-        ),
-        checkpoint_every: int = typer.Option(
-            None, help="Epochs between checkpoints. (default: 50)"
-        ),
-        eval_every: int = typer.Option(
-            None, help="Epochs between rollouts of the EMA policy; 0 turns them off. (default: 0)"
-        ),
-        eval_episodes: int = typer.Option(None, help="Episodes per evaluation. (default: 20)"),
-        eval_workers: int = typer.Option(None, help="Env processes per evaluation. (default: 1)"),
-        env: str = typer.Option(None, help="Task to evaluate on. (default: the dataset's task)"),
-        max_minutes: float = typer.Option(
-            None, help="Time budget: stop after the epoch in which it runs out, writing final."
-        ),
-        threads: int = typer.Option(None, help="torch.set_num_threads. (default: torch's default)"),
-        val_ratio: float = typer.Option(
-            None, help="Share of episodes held out for a validation loss. (default: 0)"
-        ),
-        warmup: bool = typer.Option(
-            None,
-            "--warmup/--no-warmup",
-            help="Historical-action warm-up. (default: on)",
-        ),
-        condition_on_prior: bool = typer.Option(
-            None,
-            "--condition-on-prior/--no-condition-on-prior",
-            help="FiLM also sees an embedding of the prior chunk. (default: off)",
-        ),
-        overwrite: bool = typer.Option(False, "--overwrite", help="Replace an existing RUN."),
-        progress: bool = typer.Option(True, "--progress/--no-progress", help="Show a live bar."),
-    ) -> None:
-        """Train a policy on DATASET into RUN (checkpoints, metrics.jsonl, loss/success plots)."""
-        from fastdp.training.train import train
+def train_command(
+    dataset: Path = typer.Argument(..., help="Replay buffer (zarr, DP3 layout) to train on."),
+    out: Path = typer.Option(..., "--out", "-o", help="Run directory to write."),
+    backbone: str = typer.Option(None, help="Denoiser: mamba (FastDP) or unet. (default: mamba)"),
+    unet_preset: str = typer.Option(
+        None,
+        help="UNet down dims: full 512-1024-2048 (255M) or small 184-368-736 (35.7M, near "
+        "the paper's 35.5M). (default: full)",
+    ),
+    epochs: int = typer.Option(None, help="Epochs to plan the run over. (default: 3000)"),
+    batch_size: int = typer.Option(
+        None, help="Batch size, per process under torchrun. (default: 128)"
+    ),
+    lr: float = typer.Option(None, help="AdamW learning rate. (default: 1e-4)"),
+    num_points: int = typer.Option(
+        None,
+        help="Points per cloud; fewer than stored: FPS. (default: all stored)",
+    ),
+    seed: int = typer.Option(None, help="Seed of model init, batches and noise. (default: 0)"),
+    device: str = typer.Option(None, help="auto, cpu or cuda. (default: auto)"),
+    resume: bool = typer.Option(False, "--resume", help="Continue RUN from its latest."),
+    config: Path = typer.Option(
+        None, help="A saved config.json (or run dir) to start from; flags given override it."
+    ),
+    checkpoint_every: int = typer.Option(None, help="Epochs between checkpoints. (default: 50)"),
+    eval_every: int = typer.Option(
+        None, help="Epochs between rollouts of the EMA policy; 0 turns them off. (default: 0)"
+    ),
+    eval_episodes: int = typer.Option(None, help="Episodes per evaluation. (default: 20)"),
+    eval_workers: int = typer.Option(None, help="Env processes per evaluation. (default: 1)"),
+    env: str = typer.Option(None, help="Task to evaluate on. (default: the dataset's task)"),
+    max_minutes: float = typer.Option(
+        None, help="Time budget: stop after the epoch in which it runs out, writing final."
+    ),
+    threads: int = typer.Option(None, help="torch.set_num_threads. (default: torch's default)"),
+    val_ratio: float = typer.Option(
+        None, help="Share of episodes held out for a validation loss. (default: 0)"
+    ),
+    warmup: bool = typer.Option(
+        None,
+        "--warmup/--no-warmup",
+        help="Historical-action warm-up. (default: on)",
+    ),
+    condition_on_prior: bool = typer.Option(
+        None,
+        "--condition-on-prior/--no-condition-on-prior",
+        help="FiLM also sees an embedding of the prior chunk. (default: off)",
+    ),
+    overwrite: bool = typer.Option(False, "--overwrite", help="Replace an existing RUN."),
+    progress: bool = typer.Option(True, "--progress/--no-progress", help="Show a live bar."),
+) -> None:
+    """Train a policy on DATASET into RUN (checkpoints, metrics.jsonl, loss/success plots)."""
+    from fastdp.training import train
 
-        _choice(backbone, BACKBONES, "--backbone")
-        _choice(unet_preset, UNET_PRESETS, "--unet-preset")
-        _choice(device, DEVICES, "--device")
-        if resume and overwrite:
-            raise FastDPError("--resume and --overwrite contradict each other; pick one")
-        if resume and config is not None:
-            raise FastDPError("--resume takes its config from RUN/config.json; drop --config")
-        base = {}
-        if resume:
-            if not (out / "config.json").is_file():
-                raise FastDPError(f"nothing to resume: {out} has no config.json")
-            base = _read_config_file(out)
-        elif config is not None:
-            base = _read_config_file(config)
-        policy_fields, train_config = _configs(
-            base,
-            {
-                "backbone": backbone,
-                "unet_preset": unet_preset,
-                "num_points": num_points,
-                "warmup": warmup,
-                "condition_on_prior": condition_on_prior,
-            },
-            {
-                "epochs": epochs,
-                "batch_size": batch_size,
-                "lr": lr,
-                "seed": seed,
-                "device": device,
-                "checkpoint_every": checkpoint_every,
-                "eval_every": eval_every,
-                "eval_episodes": eval_episodes,
-                "eval_workers": eval_workers,
-                "env": env,
-                "max_minutes": max_minutes,
-                "threads": threads,
-                "val_ratio": val_ratio,
-            },
-        )
-        console = Console()
-        result = train(
-            dataset,
-            out,
-            policy_fields,
-            train_config,
-            resume=resume,
-            overwrite=overwrite,
-            progress=progress,
-            console=console,
-        )
-        if int(os.environ.get("RANK", "0")) == 0:
-            _print_summary(console, result.summary)
+    _choice(backbone, BACKBONES, "--backbone")
+    _choice(unet_preset, UNET_PRESETS, "--unet-preset")
+    _choice(device, DEVICES, "--device")
+    if resume and overwrite:
+        raise FastDPError("--resume and --overwrite contradict each other; pick one")
+    if resume and config is not None:
+        raise FastDPError("--resume takes its config from RUN/config.json; drop --config")
+    base = {}
+    if resume:
+        if not (out / "config.json").is_file():
+            raise FastDPError(f"nothing to resume: {out} has no config.json")
+        base = _read_config_file(out)
+    elif config is not None:
+        base = _read_config_file(config)
+    policy_fields, train_config = _configs(
+        base,
+        {
+            "backbone": backbone,
+            "unet_preset": unet_preset,
+            "num_points": num_points,
+            "warmup": warmup,
+            "condition_on_prior": condition_on_prior,
+        },
+        {
+            "epochs": epochs,
+            "batch_size": batch_size,
+            "lr": lr,
+            "seed": seed,
+            "device": device,
+            "checkpoint_every": checkpoint_every,
+            "eval_every": eval_every,
+            "eval_episodes": eval_episodes,
+            "eval_workers": eval_workers,
+            "env": env,
+            "max_minutes": max_minutes,
+            "threads": threads,
+            "val_ratio": val_ratio,
+        },
+    )
+    console = Console()
+    result = train(
+        dataset,
+        out,
+        policy_fields,
+        train_config,
+        resume=resume,
+        overwrite=overwrite,
+        progress=progress,
+        console=console,
+    )
+    if int(os.environ.get("RANK", "0")) == 0:
+        _print_summary(console, result.summary)
+
+
+def register(app: typer.Typer) -> None:
+    app.command("train")(train_command)

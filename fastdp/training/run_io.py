@@ -1,10 +1,13 @@
-"""What a training run writes: atomic checkpoints, `metrics.jsonl`, the loss and success plots.
+"""The run directory: `RunDir` (what a training run reads and writes) and its atomic file steps.
 
-Checkpoint layout (see docs/training.md):
+    RUN/config.json               the policy and train configs, task, dataset, fastdp version
+    RUN/metrics.jsonl             one JSON line per epoch (a line cut by a kill is skipped)
+    RUN/summary.json              what the final table prints
 
     RUN/checkpoints/epoch_0010/   a complete checkpoint (written to a temp dir, then renamed)
     RUN/checkpoints/latest ->     relative symlink to the newest epoch_XXXX (replaced atomically)
     RUN/checkpoints/final  ->     relative symlink to the checkpoint of the last epoch trained
+    (the loss and success plots beside them are written by `fastdp.training.plots`)
 
 A directory appears under its final name only when every file in it is written, and a link is
 swapped with one `os.replace`, so a kill at any moment leaves `latest` pointing at a loadable
@@ -16,19 +19,17 @@ from __future__ import annotations
 
 import json
 import os
-import random
 import shutil
 import uuid
 from collections.abc import Callable, Iterable
 from pathlib import Path
 
-import numpy as np
 import torch
 
 from fastdp.errors import FastDPError
 
 TRAINER_STATE = "trainer_state.pt"
-_TMP_PREFIX = ".tmp-"
+TMP_PREFIX = ".tmp-"
 
 
 def checkpoint_name(epoch: int) -> str:
@@ -48,7 +49,7 @@ def write_checkpoint_dir(
 ) -> Path:
     """Create `checkpoints/name` atomically: `write(tmp)` fills a temp dir, which is renamed."""
     checkpoints.mkdir(parents=True, exist_ok=True)
-    tmp = checkpoints / f"{_TMP_PREFIX}{name}-{uuid.uuid4().hex[:8]}"
+    tmp = checkpoints / f"{TMP_PREFIX}{name}-{uuid.uuid4().hex[:8]}"
     tmp.mkdir()
     write(tmp)
     if trainer_state is not None:
@@ -65,7 +66,7 @@ def _replace_dir(tmp: Path, target: Path, tag: str) -> None:
     """Rename directory `tmp` to `target`; an existing `target` is first renamed aside (atomic),
     then deleted, so `target` is never half-written."""
     if target.is_symlink() or target.exists():
-        old = target.parent / f"{_TMP_PREFIX}{tag}-{target.name}-{uuid.uuid4().hex[:8]}"
+        old = target.parent / f"{TMP_PREFIX}{tag}-{target.name}-{uuid.uuid4().hex[:8]}"
         os.rename(target, old)
         os.rename(tmp, target)
         shutil.rmtree(old, ignore_errors=True)
@@ -76,7 +77,7 @@ def _replace_dir(tmp: Path, target: Path, tag: str) -> None:
 def point_link(checkpoints: Path, link: str, target_name: str) -> None:
     """Make `checkpoints/link` point at `checkpoints/target_name`, atomically."""
     path = checkpoints / link
-    tmp = checkpoints / f"{_TMP_PREFIX}link-{link}-{uuid.uuid4().hex[:8]}"
+    tmp = checkpoints / f"{TMP_PREFIX}link-{link}-{uuid.uuid4().hex[:8]}"
     try:
         os.symlink(target_name, tmp, target_is_directory=True)
     except OSError:  # no symlinks on this filesystem: copy, then swap by rename
@@ -99,7 +100,7 @@ def clean_stale(checkpoints: Path) -> None:
     if not checkpoints.is_dir():
         return
     for entry in checkpoints.iterdir():
-        if entry.name.startswith(_TMP_PREFIX):
+        if entry.name.startswith(TMP_PREFIX):
             if entry.is_symlink() or entry.is_file():
                 entry.unlink()
             else:
@@ -112,7 +113,7 @@ def prune_trainer_states(checkpoints: Path, keep: Iterable[str | None]) -> None:
     for entry in checkpoints.iterdir():
         if entry.is_symlink() or not entry.is_dir() or entry.name in keep:
             continue
-        if entry.name.startswith(_TMP_PREFIX):
+        if entry.name.startswith(TMP_PREFIX):
             continue
         state = entry / TRAINER_STATE
         if state.is_file():
@@ -130,52 +131,12 @@ def load_trainer_state(checkpoint: Path) -> dict:
         raise FastDPError(f"{path} is unreadable ({type(exc).__name__})") from exc
 
 
-# --------------------------------------------------------------------------- RNG state
-
-
-def capture_rng_state() -> dict:
-    """torch (CPU and CUDA), numpy and python RNG states as tensors/ints (weights_only safe)."""
-    np_state = np.random.get_state()
-    py_version, py_internal, py_gauss = random.getstate()
-    state = {
-        "torch": torch.get_rng_state(),
-        "numpy_keys": torch.from_numpy(np_state[1].astype(np.int64)),
-        "numpy_pos": int(np_state[2]),
-        "numpy_has_gauss": int(np_state[3]),
-        "numpy_cached_gaussian": float(np_state[4]),
-        "python_version": py_version,
-        "python_internal": list(py_internal),
-        "python_gauss": py_gauss,
-    }
-    if torch.cuda.is_available() and torch.cuda.is_initialized():
-        state["cuda"] = torch.cuda.get_rng_state_all()
-    return state
-
-
-def restore_rng_state(state: dict) -> None:
-    torch.set_rng_state(state["torch"])
-    keys = state["numpy_keys"].numpy().astype(np.uint32)
-    np.random.set_state(
-        (
-            "MT19937",
-            keys,
-            state["numpy_pos"],
-            state["numpy_has_gauss"],
-            state["numpy_cached_gaussian"],
-        )
-    )
-    random.setstate(
-        (state["python_version"], tuple(state["python_internal"]), state["python_gauss"])
-    )
-    if "cuda" in state and torch.cuda.is_available():
-        torch.cuda.set_rng_state_all(state["cuda"])
-
-
-# --------------------------------------------------------------------------- metrics and plots
+# --------------------------------------------------------------------------- text files
 
 
 def atomic_write_text(path: Path, text: str) -> None:
-    tmp = path.with_name(f"{_TMP_PREFIX}{path.name}-{uuid.uuid4().hex[:8]}")
+    """Replace `path` by `text` in one rename (a reader never sees half a file)."""
+    tmp = path.with_name(f"{TMP_PREFIX}{path.name}-{uuid.uuid4().hex[:8]}")
     tmp.write_text(text)
     os.replace(tmp, path)
 
@@ -206,114 +167,73 @@ def append_metrics(path: Path, record: dict) -> None:
         handle.flush()
 
 
-def _save_figure(fig, path: Path) -> None:
-    tmp = path.with_name(f"{_TMP_PREFIX}{path.stem}-{uuid.uuid4().hex[:8]}.png")
-    fig.savefig(tmp, dpi=110)
-    os.replace(tmp, path)
+# --------------------------------------------------------------------------- the run directory
 
 
-def plot_curves(records: list[dict], run_dir: Path) -> None:
-    """Write `loss.png` (train and validation loss per epoch) and `success.png` if evaluated."""
-    import matplotlib
+class RunDir:
+    """A training run's directory; every write is atomic (see the module docstring)."""
 
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
+    def __init__(self, path: str | Path) -> None:
+        self.path = Path(path)
+        self.config_path = self.path / "config.json"
+        self.metrics_path = self.path / "metrics.jsonl"
+        self.checkpoints = self.path / "checkpoints"
+        self.latest = self.checkpoints / "latest"
 
-    losses = [r for r in records if "loss" in r]
-    if losses:
-        fig, ax = plt.subplots(figsize=(6, 3.5))
-        ax.plot([r["epoch"] for r in losses], [r["loss"] for r in losses], label="train")
-        val = [r for r in records if "val_loss" in r]
-        if val:
-            ax.plot([r["epoch"] for r in val], [r["val_loss"] for r in val], "o-", label="val")
-        if all(r["loss"] > 0 for r in losses):
-            ax.set_yscale("log")
-        ax.set_xlabel("epoch")
-        ax.set_ylabel("diffusion loss")
-        ax.grid(alpha=0.3)
-        ax.legend()
-        fig.tight_layout()
-        _save_figure(fig, run_dir / "loss.png")
-        plt.close(fig)
-    evals = [r for r in records if "success_rate" in r]
-    if evals:
-        fig, ax = plt.subplots(figsize=(6, 3.5))
-        ax.plot([r["epoch"] for r in evals], [100 * r["success_rate"] for r in evals], "o-")
-        ax.set_ylim(-2, 102)
-        ax.set_xlabel("epoch")
-        ax.set_ylabel("success rate (%)")
-        ax.set_title("evaluation of the EMA policy")
-        ax.grid(alpha=0.3)
-        fig.tight_layout()
-        _save_figure(fig, run_dir / "success.png")
-        plt.close(fig)
+    def read_config(self) -> dict | None:
+        """The saved `config.json` (None when there is none)."""
+        return json.loads(self.config_path.read_text()) if self.config_path.is_file() else None
 
+    def can_resume(self) -> bool:
+        return self.config_path.is_file() and self.latest.exists()
 
-# --------------------------------------------------------------------------- console output
+    def is_empty(self) -> bool:
+        return not self.path.exists() or not any(self.path.iterdir())
 
+    def looks_like_a_run(self) -> bool:
+        """Whether it holds what fastdp writes (so that --overwrite may delete it)."""
+        return self.config_path.exists() or self.checkpoints.exists()
 
-def describe_record(record: dict, epochs: int) -> str:
-    """One log line for a metrics record."""
-    parts = [f"epoch {record['epoch']}/{epochs}", f"step {record['step']}"]
-    parts.append(f"loss {record['loss']:.4f}")
-    if "val_loss" in record:
-        parts.append(f"val {record['val_loss']:.4f}")
-    parts += [f"lr {record['lr']:.2e}", f"{record['samples_per_s']:.0f} samples/s"]
-    return "  ".join(parts)
+    def start(self, run_config: dict, overwrite: bool) -> None:
+        """Once every check passed: delete the old run (`overwrite`), drop what a killed run left
+        behind and write `config.json`."""
+        if overwrite and self.path.exists():
+            shutil.rmtree(self.path)
+        self.path.mkdir(parents=True, exist_ok=True)
+        clean_stale(self.checkpoints)
+        atomic_write_text(self.config_path, json.dumps(run_config, indent=2) + "\n")
 
+    def latest_name(self) -> str | None:
+        """The checkpoint `latest` points at (None before the first)."""
+        return link_target(self.checkpoints, "latest")
 
-class TrainProgress:
-    """A rich bar over the steps of this session: epoch, loss, lr, samples/s, ETA.
+    def load_trainer_state(self) -> dict:
+        """`trainer_state.pt` of `latest`."""
+        return load_trainer_state(self.latest)
 
-    Disabled (`enabled=False`) it shows nothing, but `print` still prints (when a console is
-    given), so logs keep the checkpoint and evaluation lines.
-    """
+    def save_checkpoint(
+        self, epoch: int, write: Callable[[Path], None], trainer_state: dict, final: bool
+    ) -> str:
+        """Write `epoch_XXXX` (`write(dir)` puts the weights in), point `latest` (and, `final`,
+        `final`) at it, and drop the trainer state of older checkpoints; returns its name."""
+        name = checkpoint_name(epoch)
+        if self.latest_name() != name:
+            write_checkpoint_dir(self.checkpoints, name, write, trainer_state)
+            point_link(self.checkpoints, "latest", name)
+        if final:
+            point_link(self.checkpoints, "final", name)
+        prune_trainer_states(self.checkpoints, keep=[name])
+        return name
 
-    def __init__(self, enabled, console, start_epoch: int, epochs: int, steps_per_epoch: int):
-        self.enabled, self.console, self.epochs = enabled, console, epochs
-        self.batch_steps = steps_per_epoch
-        self._total = max(0, epochs - start_epoch) * steps_per_epoch
-        self._bar = None
+    def read_metrics(self) -> list[dict]:
+        return read_metrics(self.metrics_path)
 
-    def __enter__(self) -> TrainProgress:
-        if self.enabled:
-            from rich.progress import (
-                BarColumn,
-                Progress,
-                TextColumn,
-                TimeElapsedColumn,
-                TimeRemainingColumn,
-            )
+    def truncate_metrics(self, last_epoch: int) -> None:
+        """Drop the records after `last_epoch` (epochs a killed run logged but never saved)."""
+        truncate_metrics(self.metrics_path, last_epoch)
 
-            self._bar = Progress(
-                TextColumn("epoch {task.fields[epoch]}/{task.fields[epochs]}"),
-                BarColumn(bar_width=20),
-                TextColumn("loss {task.fields[loss]:.4f}  lr {task.fields[lr]:.1e}"),
-                TextColumn("{task.fields[rate]:.0f} samples/s"),
-                TimeElapsedColumn(),
-                TextColumn("ETA"),
-                TimeRemainingColumn(),
-                console=self.console,
-            )
-            self._bar.__enter__()
-            self._task = self._bar.add_task(
-                "train", total=self._total, epoch=0, epochs=self.epochs, loss=float("nan"),
-                lr=0.0, rate=0.0,
-            )  # fmt: skip
-        return self
+    def append_metrics(self, record: dict) -> None:
+        append_metrics(self.metrics_path, record)
 
-    def advance(self, epoch: int, loss: float, lr: float, samples_per_s: float) -> None:
-        if self._bar is not None:
-            rate = samples_per_s
-            self._bar.update(self._task, advance=1, epoch=epoch, loss=loss, lr=lr, rate=rate)
-
-    def print(self, message: str) -> None:
-        if self._bar is not None:
-            self._bar.console.print(message, highlight=False)
-        elif self.console is not None:
-            self.console.print(message, highlight=False)
-
-    def __exit__(self, *exc) -> bool:
-        if self._bar is not None:
-            self._bar.__exit__(*exc)
-        return False
+    def write_summary(self, summary: dict) -> None:
+        atomic_write_text(self.path / "summary.json", json.dumps(summary, indent=2) + "\n")

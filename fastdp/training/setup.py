@@ -1,26 +1,64 @@
-"""Helpers of `train()`: set-up checks, evaluation, validation loss and DDP collectives."""
+"""What `train()` settles before its first step: the configs, the device and torch's settings, the
+dataset and the policy's shapes, and the checks of the run directory and the evaluation task."""
 
 from __future__ import annotations
 
-import json
-import random
+from collections.abc import Iterator
+from contextlib import contextmanager
 from pathlib import Path
-from typing import TYPE_CHECKING
 
-import numpy as np
 import torch
-import torch.distributed as dist
 
 from fastdp.errors import FastDPError
 from fastdp.policy.config import PolicyConfig
-from fastdp.training import run_io
+from fastdp.training.config import RESUME_LOCKED, TrainConfig
+from fastdp.training.run_io import RunDir
 
-if TYPE_CHECKING:
-    from fastdp.training.train import TrainConfig
 
-# TrainConfig fields a resumed run must keep (they define the optimisation it continues).
-RESUME_LOCKED = ("batch_size", "lr", "betas", "weight_decay", "lr_warmup_steps", "ema_power")
-RESUME_LOCKED += ("ema_max_decay", "seed", "val_ratio")
+def configs_for_run(
+    run: RunDir, resume: bool, policy_config: PolicyConfig | dict | None, config: TrainConfig | None
+) -> tuple[dict, TrainConfig]:
+    """(policy fields, TrainConfig): those given; resuming, what is not given is what the run
+    was trained with; otherwise the defaults."""
+    saved = run.read_config() if resume else None
+    if saved is not None:
+        policy_config = saved["policy"] if policy_config is None else policy_config
+        config = TrainConfig.from_dict(saved["train"]) if config is None else config
+    if isinstance(policy_config, PolicyConfig):
+        return policy_config.to_dict(), config or TrainConfig()
+    return dict(policy_config or {}), config or TrainConfig()
+
+
+def resolve_device(name: str, local_rank: int) -> torch.device:
+    if name == "auto":
+        name = "cuda" if torch.cuda.is_available() else "cpu"
+    if name.startswith("cuda"):
+        if not torch.cuda.is_available():
+            raise FastDPError("--device cuda but torch sees no CUDA device")
+        return torch.device(name if ":" in name else f"cuda:{local_rank}")
+    if name != "cpu":
+        raise FastDPError(f"--device must be auto, cpu or cuda, not {name!r}")
+    return torch.device("cpu")
+
+
+@contextmanager
+def torch_settings(device: torch.device, threads: int | None) -> Iterator[None]:
+    """torch's process-wide settings for training (`threads`, denormals flushed on CPU), put
+    back as they were on exit."""
+    previous_threads = torch.get_num_threads()
+    if threads:
+        torch.set_num_threads(threads)
+    # Adam's second moments of weights with tiny gradients underflow into denormal floats, and
+    # CPU arithmetic on those is slow (sqrt of 1M denormals: 8.7 ms vs 0.5 ms on this 2-core VM,
+    # and whole AdamW steps were seen 10x slower); flush them to zero.
+    flushing = device.type == "cpu" and torch.set_flush_denormal(True)
+    try:
+        yield
+    finally:
+        if flushing:
+            torch.set_flush_denormal(False)
+        if threads:
+            torch.set_num_threads(previous_threads)
 
 
 def policy_config_for_dataset(fields: dict, shapes: dict) -> PolicyConfig:
@@ -43,21 +81,6 @@ def policy_config_for_dataset(fields: dict, shapes: dict) -> PolicyConfig:
             )
         fields[name] = int(value)
     return PolicyConfig.from_dict(fields)
-
-
-# --------------------------------------------------------------------------- set-up helpers
-
-
-def resolve_device(name: str, local_rank: int) -> torch.device:
-    if name == "auto":
-        name = "cuda" if torch.cuda.is_available() else "cpu"
-    if name.startswith("cuda"):
-        if not torch.cuda.is_available():
-            raise FastDPError("--device cuda but torch sees no CUDA device")
-        return torch.device(name if ":" in name else f"cuda:{local_rank}")
-    if name != "cpu":
-        raise FastDPError(f"--device must be auto, cpu or cuda, not {name!r}")
-    return torch.device("cpu")
 
 
 def open_dataset(path: Path, fields: dict, config: TrainConfig):
@@ -85,11 +108,14 @@ def open_dataset(path: Path, fields: dict, config: TrainConfig):
     return train_set, val_set, policy_config
 
 
-def check_run_dir(run_dir: Path, resume: bool, overwrite: bool, policy_config, config) -> None:
+def check_run_dir(
+    run: RunDir, resume: bool, overwrite: bool, policy_config: PolicyConfig, config: TrainConfig
+) -> None:
+    """FastDPError unless `run` can be resumed with these configs (`resume`), or started."""
     if resume:
-        if not (run_dir / "config.json").is_file() or not (run_dir / "checkpoints/latest").exists():
-            raise FastDPError(f"nothing to resume: {run_dir} has no checkpoints/latest")
-        saved = json.loads((run_dir / "config.json").read_text())
+        if not run.can_resume():
+            raise FastDPError(f"nothing to resume: {run.path} has no checkpoints/latest")
+        saved = run.read_config()
         given = {"policy": policy_config.to_dict(), "train": config.to_dict()}
         for section in ("policy", "train"):
             for name, old in saved.get(section, {}).items():
@@ -98,14 +124,14 @@ def check_run_dir(run_dir: Path, resume: bool, overwrite: bool, policy_config, c
                 new = given[section].get(name)
                 if (list(new) if isinstance(new, tuple) else new) != old:
                     raise FastDPError(
-                        f"--resume: {name} is {new!r} here but {old!r} in {run_dir}/config.json;"
+                        f"--resume: {name} is {new!r} here but {old!r} in {run.config_path};"
                         " a resumed run keeps its model and optimisation settings"
                     )
-    elif run_dir.exists() and any(run_dir.iterdir()):
+    elif not run.is_empty():
         if not overwrite:
-            raise FastDPError(f"{run_dir} exists; pass --resume to continue it or --overwrite")
-        if not ((run_dir / "config.json").exists() or (run_dir / "checkpoints").exists()):
-            raise FastDPError(f"{run_dir} is not a fastdp run directory; refusing to overwrite it")
+            raise FastDPError(f"{run.path} exists; pass --resume to continue it or --overwrite")
+        if not run.looks_like_a_run():
+            raise FastDPError(f"{run.path} is not a fastdp run directory; refusing to overwrite it")
 
 
 def eval_setup(config: TrainConfig, train_set, policy_config: PolicyConfig):
@@ -122,97 +148,3 @@ def eval_setup(config: TrainConfig, train_set, policy_config: PolicyConfig):
     if isinstance(camera, str) and camera:
         env_kwargs["camera"] = camera
     return task, env_kwargs
-
-
-def seed_everything(seed: int) -> None:
-    random.seed(seed)
-    np.random.seed(seed)
-    torch.manual_seed(seed)
-
-
-def to_device(batch, device: torch.device):
-    if isinstance(batch, dict):
-        return {key: to_device(value, device) for key, value in batch.items()}
-    return batch.to(device, non_blocking=True)
-
-
-class LossModule(torch.nn.Module):
-    """`forward(batch) = policy.compute_loss(batch)`, so that DDP sees the loss as its forward."""
-
-    def __init__(self, policy: torch.nn.Module) -> None:
-        super().__init__()
-        self.policy = policy
-
-    def forward(self, batch: dict) -> torch.Tensor:
-        return self.policy.compute_loss(batch)
-
-
-# --------------------------------------------------------------------------- DDP helpers
-
-
-def barrier(world: int) -> None:
-    if world > 1:
-        dist.barrier()
-
-
-def mean_over_ranks(value: torch.Tensor, world: int) -> float:
-    if world > 1:
-        value = value.clone()
-        dist.all_reduce(value)
-        value /= world
-    return float(value)
-
-
-def rank0_decides(flag: bool, world: int) -> bool:
-    if world > 1:
-        holder = [flag]
-        dist.broadcast_object_list(holder, src=0)
-        flag = holder[0]
-    return bool(flag)
-
-
-def gather_rng(world: int, rank: int) -> list[dict]:
-    """Every rank's RNG state, gathered on rank 0 (others get [])."""
-    state = run_io.capture_rng_state()
-    if world == 1:
-        return [state]
-    states = [None] * world if rank == 0 else None
-    dist.gather_object(state, states, dst=0)
-    return states or []
-
-
-# --------------------------------------------------------------------------- evaluation
-
-
-def fork_rng(device: torch.device):
-    return torch.random.fork_rng(devices=[device] if device.type == "cuda" else [])
-
-
-def evaluate(ema_policy, task: str, config: TrainConfig, env_kwargs: dict, device) -> dict:
-    from fastdp.policy import TorchChunkPolicy
-    from fastdp.rollout.evaluate import evaluate
-
-    runner = TorchChunkPolicy(ema_policy, device=str(device))
-    with fork_rng(device):  # rollouts leave the training RNG stream untouched
-        return evaluate(
-            runner,
-            task,
-            episodes=config.eval_episodes,
-            seed=config.eval_seed,
-            workers=config.eval_workers,
-            env_kwargs=env_kwargs,
-            progress=False,
-        )
-
-
-@torch.no_grad()
-def validation_loss(ema_policy, val_set, batch_size: int, device) -> float:
-    losses, counts = [], []
-    with fork_rng(device):
-        torch.manual_seed(0)  # the same noise every time, so val losses compare across epochs
-        for start in range(0, len(val_set), batch_size):
-            idx = np.arange(start, min(start + batch_size, len(val_set)))
-            loss = ema_policy.compute_loss(to_device(val_set.get_batch(idx), device))
-            losses.append(float(loss))
-            counts.append(len(idx))
-    return float(np.average(losses, weights=counts))
