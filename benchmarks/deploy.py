@@ -29,7 +29,7 @@ from rich.table import Table
 
 from fastdp.data.normalizer import LimitsNormalizer
 from fastdp.deploy import OnnxPolicy
-from fastdp.export.graph import example_inputs, export_policy
+from fastdp.export import example_inputs, export_policy
 from fastdp.policy import FastDPPolicy, PolicyConfig
 from fastdp.policy.unet import UNET_DOWN_DIMS, UNET_SMALL_DOWN_DIMS
 

@@ -45,7 +45,7 @@ def export_command(
     ),
 ) -> None:
     """Export a trained policy to ONNX: observation history + noise (+ prior) -> action chunk."""
-    from fastdp.export.graph import export_run
+    from fastdp.export import export_run
 
     console = Console()
     with console.status("exporting (trace, check, optimize)..."):

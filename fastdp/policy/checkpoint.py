@@ -1,17 +1,20 @@
 """Checkpoints: config.json + model.safetensors (+ ema.safetensors) + normalizer.safetensors.
 
-Nothing here unpickles: weights are safetensors, configuration is JSON.
+Nothing here unpickles: weights are safetensors, configuration is JSON. This module reads and
+writes the files; `FastDPPolicy.from_pretrained` builds the policy from what it reads.
 """
 
 from __future__ import annotations
 
 import json
+from dataclasses import dataclass
 from pathlib import Path
 
 import safetensors.torch
 import torch
 
 from fastdp import __version__
+from fastdp.data.normalizer import LimitsNormalizer
 from fastdp.errors import FastDPError
 from fastdp.policy.config import PolicyConfig
 
@@ -79,7 +82,7 @@ def read_run_config(path) -> dict:
     return config
 
 
-def _weights_mismatch(expected: dict, loaded: dict, config: PolicyConfig) -> str | None:
+def weights_mismatch(expected: dict, loaded: dict, config: PolicyConfig) -> str | None:
     """One line saying how the loaded weights disagree with the config, or None."""
     missing = sorted(set(expected) - set(loaded))
     unexpected = sorted(set(loaded) - set(expected))
@@ -108,11 +111,22 @@ def _weights_mismatch(expected: dict, loaded: dict, config: PolicyConfig) -> str
     )
 
 
-def load_policy(path, use_ema: bool = True, device="cpu", backbone: str | None = None):
-    """FastDPPolicy from a checkpoint or run dir; EMA weights when present and use_ema."""
-    from fastdp.data import LimitsNormalizer
-    from fastdp.policy.policy import FastDPPolicy
+@dataclass
+class Checkpoint:
+    """What a checkpoint folder holds: the policy config, normalizer and one set of weights."""
 
+    directory: Path
+    config: PolicyConfig
+    normalizer: LimitsNormalizer
+    weights: Path  # the safetensors file `state` was read from
+    state: dict[str, torch.Tensor]
+
+
+def read_checkpoint(path, use_ema: bool = True, backbone: str | None = None) -> Checkpoint:
+    """Read a checkpoint or run dir; EMA weights when present and use_ema.
+
+    backbone: when given, FastDPError unless the checkpoint's backbone is this one.
+    """
     directory = resolve_checkpoint(path)
     config = PolicyConfig.from_dict(read_run_config(directory)["policy"])
     if backbone is not None and config.backbone != backbone:
@@ -127,9 +141,4 @@ def load_policy(path, use_ema: bool = True, device="cpu", backbone: str | None =
         state = safetensors.torch.load_file(str(weights), device="cpu")
     except Exception as exc:  # safetensors raises its own error types for bad headers
         raise FastDPError(f"{weights} is not a readable safetensors file ({exc})") from exc
-    policy = FastDPPolicy(config, normalizer)
-    problem = _weights_mismatch(policy.state_dict(), state, config)
-    if problem:
-        raise FastDPError(f"{weights}: {problem}")
-    policy.load_state_dict(state, strict=True)
-    return policy.to(device).eval()
+    return Checkpoint(directory, config, normalizer, weights, state)

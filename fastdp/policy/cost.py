@@ -69,6 +69,5 @@ def macs_per_chunk(policy, warm: bool = False, num_steps: int | None = None) -> 
     steps = min(steps, policy.warmup_start_timestep + 1) if warm else steps
     total = _flops(lambda: policy.predict_action(obs, noise=noise, **kwargs)) // 2
     with torch.inference_mode():
-        point_cloud, agent_pos = policy._normalized_observation(obs)
-        encoder = _flops(lambda: policy.encode_observation(point_cloud, agent_pos)) // 2
+        encoder = _flops(lambda: policy.encode(obs["point_cloud"], obs["agent_pos"])) // 2
     return {"total": total, "encoder": encoder, "denoiser": total - encoder, "steps": steps}

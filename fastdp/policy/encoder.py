@@ -24,11 +24,21 @@ class PointMLPLayer(nn.Module):
         # relu in place on the norm's output: layer_norm's backward needs only its input
         return F.relu_(self.norm(self.linear(x)))
 
+    def max_over_points(self, x: torch.Tensor, num_points: int) -> torch.Tensor:
+        """The layer, then the max over each cloud's points: rows (M N, C_in) -> (M, C_out).
+
+        ReLU runs after the max, on (M, C_out) instead of (M N, C_out): it is monotonic, so
+        max(relu(x)) = relu(max(x)), the same values.
+        """
+        x = self.norm(self.linear(x)).reshape(-1, num_points, self.linear.out_features)
+        return F.relu(x.amax(dim=1))
+
 
 class DP3Encoder(nn.Module):
     """DP3's encoder: per-point MLP, max-pool over points, projection; state MLP; concatenated.
 
-    point_cloud (B, N, C) and agent_pos (B, D), normalized -> (B, out_dim); out_dim = 64 + 64.
+    point_cloud (..., N, C) and agent_pos (B, D), normalized -> (B, out_dim), B the product of
+    the point cloud's leading axes; out_dim = 64 + 64.
     """
 
     def __init__(
@@ -56,9 +66,16 @@ class DP3Encoder(nn.Module):
         self.point_dim = point_dim
         self.out_dim = out_dim + state_mlp_dims[-1]
 
+    num_points: int | None = None  # points per cloud when fixed (the export: constant reshapes)
+
     def forward(self, point_cloud: torch.Tensor, agent_pos: torch.Tensor) -> torch.Tensor:
-        points = self.point_mlp(point_cloud[..., : self.point_dim])  # (B, N, channels[-1])
-        pooled = points.amax(dim=-2)  # (B, channels[-1])
+        num_points = self.num_points or point_cloud.shape[-2]
+        # the points of all clouds as one (B N, C) matrix: each layer is one matmul
+        x = point_cloud[..., : self.point_dim].reshape(-1, self.point_dim)
+        *layers, last = self.point_mlp
+        for layer in layers:
+            x = layer(x)
+        pooled = last.max_over_points(x, num_points)  # (B, channels[-1])
         return torch.cat([self.point_proj(pooled), self.state_mlp(agent_pos)], dim=-1)
 
 

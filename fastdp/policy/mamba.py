@@ -3,6 +3,10 @@
 `MambaBlock` has mamba_ssm.Mamba's parameter names and shapes (in_proj, conv1d, x_proj, dt_proj,
 A_log, D, out_proj), so a state dict moves between the two. The forward calls the functional ops
 directly (no sub-module calls) because at batch 1 and 8 tokens the cost is per op, not per FLOP.
+
+The pieces that the ONNX export replaces by another form of the same function are methods or
+attributes of their module (`MambaBlock.causal_conv`, `.softplus`, `.inner`, `.project_out`;
+`FastDPBackbone.prepare`, `.head_conv_tokens`, `.act`): fastdp/export/forms.py swaps exactly those.
 """
 
 from __future__ import annotations
@@ -51,13 +55,11 @@ class MambaBlock(nn.Module):
         dt_min: float = 0.001,
         dt_max: float = 0.1,
         dt_init_floor: float = 1e-4,
-        scan_method: str | None = None,
     ):
         super().__init__()
         self.d_model, self.d_state, self.d_conv = d_model, d_state, d_conv
         self.d_inner = expand * d_model
         self.dt_rank = math.ceil(d_model / 16)
-        self.scan_method = scan_method
         d_inner = self.d_inner
         self.in_proj = nn.Linear(d_model, 2 * d_inner, bias=False)
         self.conv1d = nn.Conv1d(d_inner, d_inner, d_conv, groups=d_inner, padding=d_conv - 1)
@@ -80,26 +82,37 @@ class MambaBlock(nn.Module):
         for linear in (self.in_proj, self.x_proj, self.dt_proj, self.out_proj):
             column_major_(linear)
 
+    softplus = staticmethod(F.softplus)  # of the time steps delta
+
     def forward(
         self, x: torch.Tensor, residual: torch.Tensor | None = None, A: torch.Tensor | None = None
     ) -> torch.Tensor:
-        """x (B, L, d_model) -> (B, L, d_model); `residual` is added inside the last matmul;
+        """x (B, L, d_model) -> (B, L, d_model); `residual` is added to the output projection;
         `A` = -exp(A_log) when the caller computed it already (once per chunk when sampling)."""
-        batch, length, _ = x.shape
         xz = F.linear(x, self.in_proj.weight)  # (B, L, 2 d_inner)
+        y = self.inner(xz, -torch.exp(self.A_log) if A is None else A)
+        return self.project_out(y, residual)
+
+    def causal_conv(self, u: torch.Tensor) -> torch.Tensor:
+        """The depthwise causal conv1d of the block, (B, L, d_inner) -> (B, L, d_inner)."""
+        return causal_depthwise_conv(u, self.conv1d.weight, self.conv1d.bias)
+
+    def inner(self, xz: torch.Tensor, A: torch.Tensor) -> torch.Tensor:
+        """Everything between in_proj and out_proj: xz (B, L, 2 d_inner), A (d_inner, N) ->
+        (B, L, d_inner): causal conv, x and dt projections, selective scan, gate."""
         u, z = xz.split(self.d_inner, dim=-1)
-        u = F.silu(causal_depthwise_conv(u, self.conv1d.weight, self.conv1d.bias))
+        u = F.silu(self.causal_conv(u))
         dt, B, C = F.linear(u, self.x_proj.weight).split(
             [self.dt_rank, self.d_state, self.d_state], dim=-1
-        )
-        dt = F.linear(dt, self.dt_proj.weight, self.dt_proj.bias)  # (B, L, d_inner)
-        if A is None:
-            A = -torch.exp(self.A_log)
-        y = selective_scan_tokens(
-            u, dt, A, B, C, self.D, z, delta_softplus=True, method=self.scan_method
-        )
+        )  # (B, L, R), (B, L, N), (B, L, N)
+        delta = self.softplus(F.linear(dt, self.dt_proj.weight, self.dt_proj.bias))
+        return selective_scan_tokens(u, delta, A, B, C, self.D, z)
+
+    def project_out(self, y: torch.Tensor, residual: torch.Tensor | None) -> torch.Tensor:
+        """out_proj of y (B, L, d_inner), plus the residual (B, L, d_model) inside one addmm."""
         if residual is None:
             return F.linear(y, self.out_proj.weight)
+        batch, length, _ = y.shape
         out = torch.addmm(residual.reshape(-1, self.d_model), y.reshape(-1, self.d_inner),
                           self.out_proj.weight.t())  # fmt: skip
         return out.view(batch, length, self.d_model)
@@ -114,17 +127,18 @@ class FiLMMambaLayer(nn.Module):
         self.norm = nn.LayerNorm(d_model)
         self.mixer = MambaBlock(d_model, d_state, d_conv, expand)
 
-    def film_params(self, cond_act: torch.Tensor) -> torch.Tensor:
-        """Mish-ed condition (..., cond_dim) -> (..., 2, 1, d_model) = (1 + scale, bias)."""
+    def film_params(self, cond_act: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """Mish-ed condition (..., cond_dim) -> (1 + scale, bias), each (..., 1, d_model)."""
         film = F.linear(cond_act, self.film.weight, self.film.bias)
-        film = film.unflatten(-1, (2, 1, -1))  # (..., 2, 1, d_model): broadcasts over tokens
-        scale, bias = film.unbind(-3)
-        return torch.stack([scale + 1, bias], dim=-3)
+        scale, bias = film.unflatten(-1, (2, 1, -1)).unbind(-3)  # 1: broadcasts over tokens
+        return scale + 1, bias
 
-    def forward(self, x: torch.Tensor, film: torch.Tensor, A: torch.Tensor | None = None):
-        """x (B, L, d_model); film (B, 2, 1, d_model) from film_params."""
-        h = torch.addcmul(film[:, 1], x, film[:, 0])
-        normed = F.layer_norm(h, (h.shape[-1],), self.norm.weight, self.norm.bias, self.norm.eps)
+    def forward(self, x: torch.Tensor, film, A: torch.Tensor | None = None) -> torch.Tensor:
+        """x (B, L, d_model); film = (1 + scale, bias), each (B, 1, d_model), from film_params."""
+        scale, bias = film
+        h = torch.addcmul(bias, x, scale)
+        norm = self.norm
+        normed = F.layer_norm(h, norm.normalized_shape, norm.weight, norm.bias, norm.eps)
         return self.mixer(normed, residual=h, A=A)
 
 
@@ -158,22 +172,30 @@ class FastDPBackbone(nn.Module):
             if isinstance(module, nn.Linear) and module.weight.is_contiguous():
                 column_major_(module)
 
-    def _films(self, step_embedding: torch.Tensor, global_cond: torch.Tensor) -> list[torch.Tensor]:
-        """step_embedding (..., B, E), global_cond (B, G) -> per layer (..., B, 2, 1, hidden)."""
+    act = staticmethod(F.mish)  # of the condition and the head conv
+
+    def _films(self, step_embedding: torch.Tensor, global_cond: torch.Tensor) -> list[tuple]:
+        """step_embedding (..., B, E), global_cond (B, G) -> per layer (1 + scale, bias), each
+        (..., B, 1, hidden)."""
         global_cond = global_cond.expand(*step_embedding.shape[:-1], -1)
-        cond_act = F.mish(torch.cat([step_embedding, global_cond], dim=-1))
+        cond_act = self.act(torch.cat([step_embedding, global_cond], dim=-1))
         return [layer.film_params(cond_act) for layer in self.layers]
 
-    def _denoise(self, sample: torch.Tensor, films: list[torch.Tensor], As=None) -> torch.Tensor:
-        x = F.linear(sample, self.action_encoder.weight, self.action_encoder.bias)  # (B, T, H)
-        for i, (layer, film) in enumerate(zip(self.layers, films, strict=True)):
-            x = layer(x, film, None if As is None else As[i])
-        x = F.layer_norm(x, (x.shape[-1],), self.norm_f.weight, self.norm_f.bias, self.norm_f.eps)
-        # conv over the chunk as unfold + matmul: (B, T + k - 1, H) -> (B, T, H * k) -> (B, T, H)
+    def head_conv_tokens(self, x: torch.Tensor) -> torch.Tensor:
+        """head_conv over the chunk as unfold + matmul: (B, T, H) -> (B, T + k - 1, H) padded ->
+        windows (B, T, H * k) -> (B, T, H)."""
         pad = HEAD_CONV_KERNEL // 2
         windows = F.pad(x, (0, 0, pad, pad)).unfold(1, HEAD_CONV_KERNEL, 1).flatten(2)
         weight = self.head_conv.weight.flatten(1)  # (H_out, H_in * k), matching windows' order
-        x = F.mish(F.linear(windows, weight, self.head_conv.bias))
+        return F.linear(windows, weight, self.head_conv.bias)
+
+    def _denoise(self, sample: torch.Tensor, films: list[tuple], As=None) -> torch.Tensor:
+        x = F.linear(sample, self.action_encoder.weight, self.action_encoder.bias)  # (B, T, H)
+        for i, (layer, film) in enumerate(zip(self.layers, films, strict=True)):
+            x = layer(x, film, None if As is None else As[i])
+        norm = self.norm_f
+        x = F.layer_norm(x, norm.normalized_shape, norm.weight, norm.bias, norm.eps)
+        x = self.act(self.head_conv_tokens(x))
         return F.linear(x, self.head.weight, self.head.bias)
 
     def forward(
@@ -185,13 +207,16 @@ class FastDPBackbone(nn.Module):
 
     # ---- sampling: everything that does not depend on x is computed once per chunk -------------
     def prepare(self, timesteps: list[int], global_cond: torch.Tensor) -> dict:
-        """Per chunk: FiLM parameters of every (step, layer), films[step][layer] (B, 2, 1, H),
-        and each layer's A = -exp(A_log)."""
+        """Per chunk: FiLM parameters of every (step, layer), films[step][layer] = (1 + scale,
+        bias), each (B, 1, H), and each layer's A = -exp(A_log)."""
         t = torch.tensor(timesteps, device=global_cond.device)
         step_embedding = self.step_embed(t)[:, None, :]  # (S, 1, E)
         step_embedding = step_embedding.expand(-1, global_cond.shape[0], -1)  # (S, B, E)
-        per_layer = self._films(step_embedding, global_cond)  # layer -> (S, B, 2, 1, H)
-        films = [list(f) for f in zip(*[f.unbind(0) for f in per_layer], strict=True)]
+        per_layer = [  # layer -> (scale, bias) unbound over steps, each S x (B, 1, H)
+            (scale.unbind(0), bias.unbind(0))
+            for scale, bias in self._films(step_embedding, global_cond)
+        ]
+        films = [[(scale[s], bias[s]) for scale, bias in per_layer] for s in range(len(timesteps))]
         return {"films": films, "A": [-torch.exp(layer.mixer.A_log) for layer in self.layers]}
 
     def denoise(self, sample: torch.Tensor, step: int, context: dict) -> torch.Tensor:

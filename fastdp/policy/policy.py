@@ -18,6 +18,7 @@ import torch.nn.functional as F
 from torch import nn
 
 from fastdp.errors import FastDPError
+from fastdp.policy.checkpoint import read_checkpoint, save_policy, weights_mismatch
 from fastdp.policy.config import PolicyConfig
 from fastdp.policy.encoder import DP3Encoder, PriorEncoder
 from fastdp.policy.mamba import FastDPBackbone
@@ -105,27 +106,54 @@ class FastDPPolicy(nn.Module):
             config.warmup_start, config.warmup_std
         )
 
-    # ---- shared pieces --------------------------------------------------------------------------
+    # ---- shared pieces (predict_action and the ONNX export run these) -------------------------
     def encode_observation(self, point_cloud: torch.Tensor, agent_pos: torch.Tensor):
         """Normalized point_cloud (B, T_o, N, C), agent_pos (B, T_o, D) -> (B, T_o * 128)."""
-        batch = point_cloud.shape[0]
-        features = self.obs_encoder(point_cloud.flatten(0, 1), agent_pos.flatten(0, 1))
-        return features.reshape(batch, -1)  # (B * T_o, F) -> (B, T_o * F)
+        features = self.obs_encoder(point_cloud, agent_pos.flatten(0, 1))  # (B * T_o, F)
+        return features.reshape(point_cloud.shape[0], -1)  # (B, T_o * F)
 
-    def _normalized_observation(self, obs: dict) -> tuple[torch.Tensor, torch.Tensor]:
-        point_cloud, agent_pos = _observation(obs, self.config)
-        return (
-            self.normalizer.normalize("point_cloud", point_cloud),
-            self.normalizer.normalize("agent_pos", agent_pos),
-        )
+    def normalize_points(self, point_cloud: torch.Tensor) -> torch.Tensor:
+        """Environment units -> [-1, 1] (the export folds this into the first point layer)."""
+        return self.normalizer.normalize("point_cloud", point_cloud)
+
+    def encode(self, point_cloud: torch.Tensor, agent_pos: torch.Tensor) -> torch.Tensor:
+        """point_cloud (B, T_o, N, C), agent_pos (B, T_o, D), environment units -> (B, T_o * F)."""
+        agent_pos = self.normalizer.normalize("agent_pos", agent_pos)
+        return self.encode_observation(self.normalize_points(point_cloud), agent_pos)
+
+    def condition(self, features, prior=None, has_prior=None) -> torch.Tensor:
+        """The denoiser's global condition (B, G) from observation features (B, F).
+
+        prior: normalized prior chunk (B, T_p, A), or None (no row has one); has_prior: (B,) bool,
+        the rows whose prior is valid (None: all). Without condition_on_prior: the features.
+        """
+        if self.prior_encoder is None:
+            return features
+        if prior is None:  # the learned "no prior" embedding for every row
+            embedding = self.prior_encoder.no_prior.expand(features.shape[0], -1)
+        else:
+            embedding = self.prior_encoder(prior, has_prior)
+        return torch.cat([features, embedding], dim=-1)
+
+    def warm_start(self, prior: torch.Tensor, noise: torch.Tensor) -> torch.Tensor:
+        """x_k = sqrt(abar_k) (prior + warmup_std noise), k = warmup_start_timestep; normalized."""
+        abar = self.scheduler._abar[self.warmup_start_timestep]
+        return math.sqrt(abar) * (prior + self.config.warmup_std * noise)
+
+    def sample(self, x: torch.Tensor, timesteps: list[int], cond: torch.Tensor) -> torch.Tensor:
+        """DDIM over the given timesteps from x (normalized, at timesteps[0]) to the clean chunk."""
+        context = self.model.prepare(timesteps, cond)  # per-chunk work, not per step
+        for i, t in enumerate(timesteps):
+            prev = timesteps[i + 1] if i + 1 < len(timesteps) else -1
+            x = self.scheduler.step(self.model.denoise(x, i, context), t, x, prev)
+        return x
 
     # ---- training -------------------------------------------------------------------------------
     def compute_loss(self, batch: dict) -> torch.Tensor:
         """Denoising MSE on a batch {"obs": {...}, "action", "prior_action", "prior_valid"}."""
         cfg = self.config
-        point_cloud, agent_pos = self._normalized_observation(batch["obs"])
+        cond = self.encode(*_observation(batch["obs"], cfg))
         action = self.normalizer.normalize("action", batch["action"])  # (B, T_p, A)
-        cond = self.encode_observation(point_cloud, agent_pos)
         batch_size = action.shape[0]
         if self.prior_encoder is not None:
             if "prior_action" not in batch or "prior_valid" not in batch:
@@ -133,7 +161,7 @@ class FastDPPolicy(nn.Module):
             prior = self.normalizer.normalize("action", batch["prior_action"])
             keep = torch.rand(batch_size, device=action.device) >= cfg.prior_dropout
             valid = (batch["prior_valid"].reshape(-1) > 0.5) & keep
-            cond = torch.cat([cond, self.prior_encoder(prior, valid)], dim=-1)
+            cond = self.condition(cond, prior, valid)
         noise = torch.randn_like(action)
         timesteps = torch.randint(0, cfg.num_train_timesteps, (batch_size,), device=action.device)
         noisy = self.scheduler.add_noise(action, noise, timesteps)
@@ -142,14 +170,6 @@ class FastDPPolicy(nn.Module):
         return F.mse_loss(prediction, target)
 
     # ---- sampling -------------------------------------------------------------------------------
-    def _sample(self, x: torch.Tensor, timesteps: list[int], cond: torch.Tensor) -> torch.Tensor:
-        """DDIM over the given timesteps from x (normalized, at timesteps[0]) to the clean chunk."""
-        context = self.model.prepare(timesteps, cond)  # per-chunk work, not per step
-        for i, t in enumerate(timesteps):
-            prev = timesteps[i + 1] if i + 1 < len(timesteps) else -1
-            x = self.scheduler.step(self.model.denoise(x, i, context), t, x, prev)
-        return x
-
     @torch.inference_mode()
     def predict_action(
         self,
@@ -176,8 +196,7 @@ class FastDPPolicy(nn.Module):
             (condition_on_prior).
         """
         cfg = self.config
-        point_cloud, agent_pos = self._normalized_observation(obs)
-        cond = self.encode_observation(point_cloud, agent_pos)  # once per chunk
+        cond = self.encode(*_observation(obs, cfg))  # once per chunk
         batch, device = cond.shape[0], cond.device
         shape = (batch, cfg.horizon, cfg.action_dim)
         if noise is None:
@@ -188,7 +207,7 @@ class FastDPPolicy(nn.Module):
             raise FastDPError(f"noise must have shape {shape}, got {tuple(noise.shape)}")
 
         has_prior = torch.zeros(batch, dtype=torch.bool, device=device)
-        prior = torch.zeros(shape, device=device)
+        prior = None
         if warm_start is not None:
             if tuple(warm_start.shape) != shape:
                 raise FastDPError(f"warm_start must have shape {shape}, got {warm_start.shape}")
@@ -197,33 +216,30 @@ class FastDPPolicy(nn.Module):
                 has_prior = warm_start_mask.to(device=device, dtype=torch.bool).reshape(batch)
             prior = self.normalizer.normalize("action", warm_start.to(device=device))
             prior = torch.where(has_prior[:, None, None], prior, 0.0)
-        if self.prior_encoder is not None:
-            cond = torch.cat([cond, self.prior_encoder(prior, has_prior)], dim=-1)
+        cond = self.condition(cond, prior, has_prior)
 
         warm = has_prior if start_from_prior else torch.zeros_like(has_prior)
         cold_timesteps = self.scheduler.inference_timesteps(num_steps or cfg.num_inference_steps)
-        k = self.warmup_start_timestep
-        warm_timesteps = self.scheduler.warm_timesteps(k, warmup_steps or cfg.warmup_steps)
-        warm_x = math.sqrt(self.scheduler._abar[k]) * (prior + cfg.warmup_std * noise)
-
+        warm_timesteps = self.scheduler.warm_timesteps(
+            self.warmup_start_timestep, warmup_steps or cfg.warmup_steps
+        )
         n_warm = int(warm.sum())
         if n_warm == 0:
-            actions = self._sample(noise, cold_timesteps, cond)
+            actions = self.sample(noise, cold_timesteps, cond)
         elif n_warm == batch:
-            actions = self._sample(warm_x, warm_timesteps, cond)
+            actions = self.sample(self.warm_start(prior, noise), warm_timesteps, cond)
         else:  # mixed batch: each group runs its own schedule
             actions = torch.empty(shape, device=device)
             rows = warm.nonzero().squeeze(1)
-            actions[rows] = self._sample(warm_x[rows], warm_timesteps, cond[rows])
+            warm_x = self.warm_start(prior[rows], noise[rows])
+            actions[rows] = self.sample(warm_x, warm_timesteps, cond[rows])
             rows = (~warm).nonzero().squeeze(1)
-            actions[rows] = self._sample(noise[rows], cold_timesteps, cond[rows])
+            actions[rows] = self.sample(noise[rows], cold_timesteps, cond[rows])
         return self.normalizer.unnormalize("action", actions)
 
     # ---- checkpoints ----------------------------------------------------------------------------
     def save_pretrained(self, directory, ema_state_dict=None, extra_config=None) -> Path:
         """Write config.json, model/ema (if given)/normalizer .safetensors into `directory`."""
-        from fastdp.policy.checkpoint import save_policy
-
         return save_policy(self, directory, ema_state_dict, extra_config)
 
     @classmethod
@@ -234,9 +250,13 @@ class FastDPPolicy(nn.Module):
 
         backbone: when given, FastDPError unless the checkpoint's backbone is this one.
         """
-        from fastdp.policy.checkpoint import load_policy
-
-        return load_policy(path, use_ema=use_ema, device=device, backbone=backbone)
+        checkpoint = read_checkpoint(path, use_ema=use_ema, backbone=backbone)
+        policy = cls(checkpoint.config, checkpoint.normalizer)
+        problem = weights_mismatch(policy.state_dict(), checkpoint.state, checkpoint.config)
+        if problem:
+            raise FastDPError(f"{checkpoint.weights}: {problem}")
+        policy.load_state_dict(checkpoint.state, strict=True)
+        return policy.to(device).eval()
 
 
 class TorchChunkPolicy:

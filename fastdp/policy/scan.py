@@ -7,12 +7,11 @@ For every channel d and state n (all tensors per batch row):
 
 with delta = softplus(delta + delta_bias) when asked (mamba_ssm.selective_scan_ref's semantics).
 
-Two formulations, selectable with `method`:
-- "loop": the recurrence over time, one fused multiply-add per token. Our sequences are 8-32 tokens;
-  on a 2-core CPU this is the fastest for inference and training (numbers in docs/policy.md).
-- "segsum": closed form h_t = sum_{s<=t} exp(S_t - S_s) delta_s B_s u_s with S the cumulative sum
-  of delta A, built from an (L, L) causal mask: a handful of large ops and no Python loop (a small
-  graph for ONNX), but O(L^2) memory and work.
+The recurrence runs over time, one fused multiply-add per token (`linear_recurrence`, the one
+implementation; fastdp/deploy/ops/fastdp_ops.c has the C form, tested against it): our
+sequences are 8-32 tokens, where this beats a closed form with an (L, L) mask by 7-100x on CPU
+(docs/policy.md). The states are kept (b, l, n, d), channels last, the layout the ONNX export
+traces as well. Training goes through `_Recurrence`, whose backward is written by hand.
 """
 
 from __future__ import annotations
@@ -25,39 +24,44 @@ try:  # the fused CUDA kernel, only when mamba_ssm is installed with its extensi
 except Exception:  # noqa: BLE001 - ImportError, or a broken build raising at import
     _cuda_selective_scan = None
 
-SCAN_METHODS = ("loop", "segsum")
-DEFAULT_SCAN_METHOD = "loop"
+SCAN_METHODS = ("loop",)  # plain-PyTorch formulations; "cuda" is mamba_ssm's kernel
 
 
-def cuda_kernel_available() -> bool:
-    """True when mamba_ssm's selective-scan CUDA kernel imported."""
-    return _cuda_selective_scan is not None
+def linear_recurrence(a: torch.Tensor, b: torch.Tensor, inplace: bool = False) -> torch.Tensor:
+    """h_t = a_t * h_{t-1} + b_t along dim 1 with h_0 = b_0: a, b (bt, l, ...) -> h (bt, l, ...).
+
+    inplace: the states overwrite b (one op per token, no copies: the eager path); else each
+    token's state is a new tensor, joined at the end (what autograd-free ONNX tracing needs).
+    """
+    decay, drive = a.split(1, dim=1), b.split(1, dim=1)  # l x (bt, 1, ...)
+    update = torch.Tensor.addcmul_ if inplace else torch.addcmul
+    states = [drive[0]]
+    for t in range(1, len(drive)):
+        states.append(update(drive[t], decay[t], states[-1]))
+    return b if inplace else torch.cat(states, dim=1)
 
 
 class _Recurrence(torch.autograd.Function):
     """y_t = <C_t, h_t> with h_t = a_t * h_{t-1} + b_t, and a hand-written reverse-time backward.
 
-    Autograd through the Python loop records 2 ops per token and stacks the states; this keeps
-    one (b, l, d, n) state buffer and runs the adjoint recurrence G_t = C_t gy_t + a_{t+1} G_{t+1}
+    Autograd through the token loop records 2 ops per token and keeps every slice; this keeps
+    one (bt, l, n, d) state buffer and runs the adjoint recurrence G_t = C_t gy_t + a_{t+1} G_{t+1}
     in place, which made the training step's scan several times faster on CPU (docs/policy.md).
     """
 
     @staticmethod
     def forward(ctx, a: torch.Tensor, b: torch.Tensor, C: torch.Tensor) -> torch.Tensor:
-        # a, b (bt, l, d, n); C (bt, l, n) -> y (bt, l, d)
-        h = b.clone()
-        states, decay = h.unbind(1), a.unbind(1)
-        for t in range(1, len(states)):
-            states[t].addcmul_(decay[t], states[t - 1])
+        # a, b (bt, l, n, d); C (bt, l, n) -> y (bt, l, d)
+        h = linear_recurrence(a, b.clone(), inplace=True)
         ctx.save_for_backward(a, h, C)
-        return (h @ C.unsqueeze(-1)).squeeze(-1)
+        return (C.unsqueeze(2) @ h).squeeze(2)
 
     @staticmethod
     def backward(ctx, gy: torch.Tensor):
         a, h, C = ctx.saved_tensors
         gy = gy.contiguous()
-        grad_C = (gy.unsqueeze(-2) @ h).squeeze(-2)  # (bt, l, 1, d) @ (bt, l, d, n) -> (bt, l, n)
-        G = gy.unsqueeze(-1) * C.unsqueeze(-2)  # dL/dh_t from y_t alone: (bt, l, d, n)
+        grad_C = (h @ gy.unsqueeze(-1)).squeeze(-1)  # (bt, l, n, d) @ (bt, l, d, 1) -> (bt, l, n)
+        G = C.unsqueeze(-1) * gy.unsqueeze(-2)  # dL/dh_t from y_t alone: (bt, l, n, d)
         adjoint, decay = G.unbind(1), a.unbind(1)
         for t in range(len(adjoint) - 2, -1, -1):
             adjoint[t].addcmul_(decay[t + 1], adjoint[t + 1])
@@ -66,30 +70,13 @@ class _Recurrence(torch.autograd.Function):
         return grad_a, G, grad_C
 
 
-def _scan_loop(dA: torch.Tensor, dBu: torch.Tensor, C: torch.Tensor) -> torch.Tensor:
-    """dA, dBu (b, l, d, n); C (b, l, n) -> y (b, l, d). Overwrites dBu when not differentiating."""
-    if torch.is_grad_enabled() and (dA.requires_grad or dBu.requires_grad or C.requires_grad):
-        return _Recurrence.apply(dA, dBu, C)
-    # no autograd: update the states in place (dBu is the caller's temporary)
-    h = dBu
-    states, decay = h.unbind(1), dA.unbind(1)
-    for t in range(1, len(states)):
-        states[t].addcmul_(decay[t], states[t - 1])
-    return (h @ C.unsqueeze(-1)).squeeze(-1)  # (b, l, d, n) @ (b, l, n, 1) -> (b, l, d)
-
-
-def _scan_segsum(
-    delta_A: torch.Tensor, delta_u: torch.Tensor, B: torch.Tensor, C: torch.Tensor
-) -> torch.Tensor:
-    """delta_A (b, l, d, n) (log decay), C, B (b, l, n), delta_u (b, l, d) -> y (b, l, d)."""
-    length = delta_A.shape[1]
-    S = torch.cumsum(delta_A, dim=1)  # (b, l, d, n)
-    log_decay = S.unsqueeze(2) - S.unsqueeze(1)  # (b, t, s, d, n): sum_{k=s+1..t} delta_k A
-    causal = torch.ones(length, length, dtype=torch.bool, device=S.device).tril()
-    decay = torch.exp(log_decay.masked_fill(~causal[:, :, None, None], float("-inf")))
-    CB = C.unsqueeze(2) * B.unsqueeze(1)  # (b, t, s, n)
-    kernel = (decay @ CB.unsqueeze(-1)).squeeze(-1)  # (b, t, s, d)
-    return (kernel * delta_u.unsqueeze(1)).sum(2)  # (b, t, d)
+def _scan_loop(decay: torch.Tensor, drive: torch.Tensor, C: torch.Tensor) -> torch.Tensor:
+    """decay, drive (b, l, n, d); C (b, l, n) -> y (b, l, d)."""
+    if torch.is_grad_enabled() and (decay.requires_grad or drive.requires_grad or C.requires_grad):
+        return _Recurrence.apply(decay, drive, C)
+    # drive is the caller's temporary: the states may overwrite it, except in an ONNX trace
+    states = linear_recurrence(decay, drive, inplace=not torch.jit.is_tracing())  # (b, l, n, d)
+    return (C.unsqueeze(2) @ states).squeeze(2)  # (b, l, 1, n) @ (b, l, n, d) -> (b, l, d)
 
 
 def selective_scan_tokens(
@@ -106,8 +93,8 @@ def selective_scan_tokens(
 ) -> torch.Tensor:
     """The scan in token-major layout: u, delta, z (b, l, d); A (d, n); B, C (b, l, n) -> (b, l, d).
 
-    method: "loop" | "segsum" | "cuda" | None (None: the CUDA kernel for CUDA tensors when
-    mamba_ssm is installed, else "loop").
+    method: "loop" | "cuda" | None (None: the CUDA kernel for CUDA tensors when mamba_ssm is
+    installed, else "loop").
     """
     if method == "cuda" or (method is None and u.is_cuda and _cuda_selective_scan is not None):
         out = _cuda_selective_scan(
@@ -115,20 +102,15 @@ def selective_scan_tokens(
             D, None if z is None else z.transpose(1, 2), delta_bias, delta_softplus,
         )  # fmt: skip
         return out.transpose(1, 2)
-    method = method or DEFAULT_SCAN_METHOD
+    if method not in (None, *SCAN_METHODS):
+        raise ValueError(f"unknown scan method '{method}'; choose one of {SCAN_METHODS} or 'cuda'")
     if delta_bias is not None:
         delta = delta + delta_bias
     if delta_softplus:
         delta = F.softplus(delta)
-    delta_u = delta * u  # (b, l, d)
-    delta_A = delta.unsqueeze(-1) * A  # (b, l, d, n)
-    if method == "loop":
-        dBu = delta_u.unsqueeze(-1) * B.unsqueeze(2)  # (b, l, d, n)
-        y = _scan_loop(delta_A.exp_(), dBu, C)  # exp in place: one (b, l, d, n) buffer less
-    elif method == "segsum":
-        y = _scan_segsum(delta_A, delta_u, B, C)
-    else:
-        raise ValueError(f"unknown scan method '{method}'; choose one of {SCAN_METHODS} or 'cuda'")
+    decay = (delta.unsqueeze(2) * A.T).exp_()  # (b, l, 1, d) * (n, d) -> (b, l, n, d)
+    drive = B.unsqueeze(-1) * (delta * u).unsqueeze(2)  # (b, l, n, 1) * (b, l, 1, d)
+    y = _scan_loop(decay, drive, C)
     if D is not None:
         y = torch.addcmul(y, u, D)
     if z is not None:

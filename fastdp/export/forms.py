@@ -1,0 +1,298 @@
+"""Export forms: the policy's own network with a few pieces swapped for ONNX Runtime.
+
+`for_export(policy, timesteps, fused)` returns a copy of the policy's module tree (sharing its
+parameters; the policy itself is not touched) in which only these pieces differ, each the same
+function as the piece it replaces (the numbers behind each choice are in docs/deployment.md):
+
+- every Mish is `mish_exp_div` and the Mamba blocks' softplus is `softplus_exp_log`: Exp/Log/Div,
+  which onnxruntime vectorizes (its Softplus op is ~50x slower per element on this CPU);
+- the point normalization is folded into the first point layer (W (s x + o) + b);
+- the depthwise causal conv over the 8-ish tokens is a masked (L, L, d_inner) band product, and
+  the head conv one matmul with a constant shift matrix;
+- FiLM for every (step, layer) comes out of one matmul per chunk: FiLM is linear in
+  mish([step_embedding, cond]) = [mish(step_embedding), mish(cond)], and the step-embedding half is
+  a constant for a fixed schedule;
+- fused: each Mamba block between in_proj and out_proj is one `ai.fastdp::MambaInner` node, and
+  each point layer's bias + LayerNorm + ReLU (the last one with the max-pool) one `PointNorm*`
+  node (the custom ops of fastdp/deploy/ops/fastdp_ops.c).
+"""
+
+from __future__ import annotations
+
+import copy
+import math
+
+import torch
+import torch.nn.functional as F
+from torch import nn
+
+from fastdp.deploy.ops import DOMAIN, OP_TYPE
+from fastdp.policy.encoder import PointMLPLayer
+from fastdp.policy.mamba import FastDPBackbone, MambaBlock
+
+SOFTPLUS_LINEAR_ABOVE = 20.0  # as torch.nn.functional.softplus's threshold
+MISH_SATURATES_ABOVE = 20.0  # tanh(softplus(x)) == 1 in float32 beyond this
+
+
+def softplus_exp_log(x: torch.Tensor) -> torch.Tensor:
+    """softplus as max(x, log(1 + exp(min(x, 20)))): torch's linear branch above 20, no overflow,
+    and Clip/Exp/Add/Log/Max only (onnxruntime's Softplus op and Greater+Where are slow)."""
+    exp = torch.exp(torch.clamp(x, max=SOFTPLUS_LINEAR_ABOVE))
+    return torch.maximum(x, torch.log(exp + 1.0))
+
+
+def mish_exp_div(x: torch.Tensor) -> torch.Tensor:
+    """mish(x) = x tanh(softplus(x)) = x n / (n + 2) with n = e^x (e^x + 2): Exp, Mul, Div only."""
+    e = torch.exp(torch.clamp(x, max=MISH_SATURATES_ABOVE))
+    n = e * (e + 2.0)
+    return x * (n / (n + 2.0))
+
+
+class MishExpDiv(nn.Module):
+    """nn.Mish's export form."""
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        return mish_exp_div(x)
+
+
+# ---- the custom ops: a torch forward for shapes while tracing, and their ONNX node -------------
+def _typed_like(out, like, sizes):
+    """Give a custom-op output `like`'s dtype with `sizes` (None: dynamic) for ONNX shape checks."""
+    out.setType(like.type().with_sizes(sizes))
+    return out
+
+
+class _FusedMambaInner(torch.autograd.Function):
+    """`MambaBlock.inner` as one `ai.fastdp::MambaInner` node when traced. In torch the output is
+    `stock`, the stock block's own result, which the node does not read (so the traced stock ops
+    are dead code and dropped). Node inputs: xz (B, L, 2D); conv_t (K, D), conv_b (D);
+    x_proj (R + 2N, D); dt_proj_t (R, D), dt_bias (D); A2 = A^T log2(e) (N, D); D (D)."""
+
+    @staticmethod
+    def forward(ctx, stock, xz, conv_t, conv_b, x_proj, dt_proj_t, dt_bias, A2, D):
+        return stock
+
+    @staticmethod
+    def symbolic(g, stock, xz, conv_t, conv_b, x_proj, dt_proj_t, dt_bias, A2, D):
+        out = g.op(f"{DOMAIN}::{OP_TYPE}", xz, conv_t, conv_b, x_proj, dt_proj_t, dt_bias, A2, D)
+        sizes = xz.type().varyingSizes()  # (B, L, 2D) -> (B, L, D)
+        return _typed_like(out, xz, [*sizes[:-1], D.type().varyingSizes()[0]])
+
+
+class _PointNormRelu(torch.autograd.Function):
+    """relu(LayerNorm(x + bias)) of (M, C) rows: the `ai.fastdp::PointNormRelu` node when traced
+    (one pass instead of onnxruntime's Gemm bias, LayerNormalization and Relu); torch otherwise."""
+
+    @staticmethod
+    def forward(ctx, x, bias, weight, norm_bias, eps):
+        return F.relu(F.layer_norm(x + bias, x.shape[-1:], weight, norm_bias, float(eps[0])))
+
+    @staticmethod
+    def symbolic(g, x, bias, weight, norm_bias, eps):
+        out = g.op(f"{DOMAIN}::PointNormRelu", x, bias, weight, norm_bias, eps)
+        return _typed_like(out, x, x.type().varyingSizes())
+
+
+class _PointNormMaxRelu(torch.autograd.Function):
+    """relu(max over points of LayerNorm(x + bias)), x (F, P, C) -> (F, C): DP3's last point
+    layer and max-pool as the `ai.fastdp::PointNormMaxRelu` node when traced; torch otherwise."""
+
+    @staticmethod
+    def forward(ctx, x, bias, weight, norm_bias, eps):
+        normed = F.layer_norm(x + bias, x.shape[-1:], weight, norm_bias, float(eps[0]))
+        return F.relu(normed.amax(dim=1))
+
+    @staticmethod
+    def symbolic(g, x, bias, weight, norm_bias, eps):
+        out = g.op(f"{DOMAIN}::PointNormMaxRelu", x, bias, weight, norm_bias, eps)
+        sizes = x.type().varyingSizes()
+        return _typed_like(out, x, [sizes[0], sizes[2]])
+
+
+# ---- export forms of the policy's modules ------------------------------------------------------
+class FusedPointMLPLayer(PointMLPLayer):
+    """A point layer as onnxruntime's MatMul and one custom op for bias + LayerNorm + ReLU."""
+
+    def _setup(self) -> None:
+        self.register_buffer("eps", torch.tensor([self.norm.eps], dtype=torch.float32))
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        args = (self.linear.bias, self.norm.weight, self.norm.bias, self.eps)
+        return _PointNormRelu.apply(F.linear(x, self.linear.weight), *args)
+
+    def max_over_points(self, x: torch.Tensor, num_points: int) -> torch.Tensor:
+        x = F.linear(x, self.linear.weight).reshape(-1, num_points, self.linear.out_features)
+        args = (self.linear.bias, self.norm.weight, self.norm.bias, self.eps)
+        return _PointNormMaxRelu.apply(x, *args)
+
+
+class ExportMambaBlock(MambaBlock):
+    """MambaBlock with the band-product conv, exp/log softplus and a plain residual add."""
+
+    softplus = staticmethod(softplus_exp_log)
+
+    def _setup(self, length: int) -> None:
+        self.register_buffer("conv_band", _causal_conv_band(self.conv1d, length))
+
+    def causal_conv(self, u: torch.Tensor) -> torch.Tensor:
+        # (B, 1, L_in, d) * (L_out, L_in, d), summed over L_in: y_t = sum_s band[t, s] u_s
+        return (u.unsqueeze(1) * self.conv_band).sum(2) + self.conv1d.bias
+
+    def project_out(self, y: torch.Tensor, residual: torch.Tensor | None) -> torch.Tensor:
+        out = F.linear(y, self.out_proj.weight)
+        return out if residual is None else residual + out
+
+
+class FusedMambaBlock(ExportMambaBlock):
+    """ExportMambaBlock whose `inner` is the `ai.fastdp::MambaInner` custom op."""
+
+    def _setup(self, length: int) -> None:
+        super()._setup(length)
+        A_t = -torch.exp(self.A_log.detach()).T  # (N, d_inner)
+        fused = {  # the custom op's layouts (see _FusedMambaInner)
+            "conv_t": self.conv1d.weight[:, 0, :].T,
+            "x_proj_w": self.x_proj.weight,
+            "dt_proj_t": self.dt_proj.weight.T,
+            "A2": A_t * math.log2(math.e),
+        }
+        for name, value in fused.items():
+            self.register_buffer(name, value.detach().contiguous())
+
+    def inner(self, xz: torch.Tensor, A: torch.Tensor) -> torch.Tensor:
+        return _FusedMambaInner.apply(
+            super().inner(xz, A), xz, self.conv_t, self.conv1d.bias, self.x_proj_w, self.dt_proj_t,
+            self.dt_proj.bias, self.A2, self.D,
+        )  # fmt: skip
+
+
+class ExportFastDPBackbone(FastDPBackbone):
+    """FastDPBackbone with FiLM from one matmul per chunk and the head conv as one matmul, for
+    the fixed `timesteps` given to `_setup`."""
+
+    act = staticmethod(mish_exp_div)
+
+    def _setup(self, timesteps: list[int], horizon: int) -> None:
+        self.timesteps = list(timesteps)
+        hidden = self.action_encoder.out_features
+        with torch.no_grad():  # the original step embedding and mish: these are constants
+            step_act = F.mish(self.step_embed(torch.tensor(timesteps)))  # (S, E)
+            embed_dim = step_act.shape[1]
+            weights = [layer.film.weight for layer in self.layers]  # each (2H, E + G)
+            biases = [layer.film.bias for layer in self.layers]
+            # constant part per (step, layer): W_E mish(e_s) + b, and the "1 +" of the scale
+            const = torch.stack(
+                [step_act @ w[:, :embed_dim].T + b for w, b in zip(weights, biases, strict=True)],
+                dim=1,
+            )  # (S, n_layers, 2H)
+            const[..., :hidden] += 1.0
+        self.register_buffer("film_const", const.reshape(len(timesteps), -1, hidden))
+        self.register_buffer("film_weight", torch.cat([w[:, embed_dim:] for w in weights]).detach())
+        shift, weight = _conv_as_matmul(self.head_conv, horizon)
+        self.register_buffer("head_shift", shift)
+        self.register_buffer("head_weight", weight)
+        self.horizon, self.head_window = horizon, weight.shape[0]  # ints: constant reshapes
+        for i, layer in enumerate(self.layers):  # A = -exp(A_log) (d_inner, N) as a constant
+            self.register_buffer(f"A_{i}", -torch.exp(layer.mixer.A_log.detach()))
+
+    def prepare(self, timesteps: list[int], global_cond: torch.Tensor) -> dict:
+        if list(timesteps) != self.timesteps:
+            raise ValueError(f"this export form is for timesteps {self.timesteps}, not {timesteps}")
+        batch, hidden = global_cond.shape[0], self.film_const.shape[-1]
+        film = F.linear(self.act(global_cond), self.film_weight)  # (B, n_layers * 2H)
+        film = film.reshape(batch, 1, -1, hidden) + self.film_const  # (B, S, n_layers * 2, H)
+        film = film.reshape(batch, -1, hidden).split(1, dim=1)  # S n_layers 2 x (B, 1, H)
+        n_layers = len(self.layers)
+        pairs = list(zip(film[::2], film[1::2], strict=True))  # (1 + scale, bias) per (step, layer)
+        films = [pairs[s * n_layers : (s + 1) * n_layers] for s in range(len(timesteps))]
+        return {"films": films, "A": [getattr(self, f"A_{i}") for i in range(n_layers)]}
+
+    def head_conv_tokens(self, x: torch.Tensor) -> torch.Tensor:
+        # the constant shift matrix gathers every token's window: (B, L K, H) -> (B, L, K H)
+        windows = (self.head_shift @ x).reshape(-1, self.horizon, self.head_window)
+        return windows @ self.head_weight + self.head_conv.bias
+
+
+def _causal_conv_band(conv: nn.Conv1d, length: int) -> torch.Tensor:
+    """Depthwise causal conv (d, 1, K) as a band (L_out, L_in, d): y_t = sum_s band[t, s] x_s."""
+    weight = conv.weight.detach()[:, 0, :]  # (d, K)
+    kernel = weight.shape[1]
+    band = torch.zeros(length, length, weight.shape[0], dtype=weight.dtype)
+    for t in range(length):
+        for j in range(kernel):
+            s = t - (kernel - 1) + j
+            if s >= 0:
+                band[t, s] = weight[:, j]
+    return band
+
+
+def _conv_as_matmul(conv: nn.Conv1d, length: int) -> tuple[torch.Tensor, torch.Tensor]:
+    """A "same"-padded conv1d over L tokens as windows = shift @ x, y = windows @ weight + bias:
+    shift (L K, L) selects token t + j - pad for row t K + j (zero rows in the padding), so
+    (B, L K, H_in) reshapes to the windows (B, L, K H_in); weight (K H_in, H_out)."""
+    weight = conv.weight.detach()  # (H_out, H_in, K)
+    kernel, pad = weight.shape[-1], conv.padding[0]
+    shift = torch.zeros(length * kernel, length, dtype=weight.dtype)
+    for t in range(length):
+        for j in range(kernel):
+            if 0 <= t + j - pad < length:
+                shift[t * kernel + j, t + j - pad] = 1.0
+    return shift, weight.permute(2, 1, 0).reshape(-1, weight.shape[0]).contiguous()
+
+
+# ---- the swap ----------------------------------------------------------------------------------
+def _copy_tree(module: nn.Module) -> nn.Module:
+    """A copy of the module tree that shares every parameter and buffer with the original, so
+    that swapping a submodule or a class in the copy leaves the original as it was."""
+    new = copy.copy(module)
+    new._parameters = dict(module._parameters)
+    new._buffers = dict(module._buffers)
+    new._modules = {name: _copy_tree(m) for name, m in module._modules.items() if m is not None}
+    return new
+
+
+def _as(module: nn.Module, cls: type, *setup_args) -> nn.Module:
+    """`module` (a fresh copy) turned into its export form `cls`, a subclass of its class."""
+    module.__class__ = cls
+    module._setup(*setup_args)
+    return module
+
+
+def _fold_normalization(layer: PointMLPLayer, scale, offset) -> None:
+    """First point layer of env-unit points: W (s x + o) + b = (W diag s) x + (W o + b)."""
+    linear = layer.linear
+    folded = nn.Linear(linear.in_features, linear.out_features)
+    dim = linear.in_features
+    scale, offset = (torch.as_tensor(v)[:dim] for v in (scale, offset))
+    with torch.no_grad():
+        folded.weight.copy_(linear.weight * scale)
+        folded.bias.copy_(linear.bias + linear.weight @ offset)
+    layer.linear = folded.requires_grad_(False)
+
+
+def _identity(x: torch.Tensor) -> torch.Tensor:
+    return x
+
+
+def for_export(policy, timesteps: list[int], fused: bool = False):
+    """The policy's network in its export form for DDIM over `timesteps` (see the module doc).
+
+    The copy's `encode` takes environment-unit points (their normalization is folded in).
+    """
+    export = _copy_tree(policy).eval()
+    layers = export.obs_encoder.point_mlp
+    _fold_normalization(layers[0], *policy.normalizer.scale_offset("point_cloud"))
+    export.normalize_points = _identity
+    export.obs_encoder.num_points = policy.config.num_points
+    if fused:
+        for layer in layers:
+            _as(layer, FusedPointMLPLayer)
+    if policy.config.backbone == "mamba":
+        horizon = policy.config.horizon
+        for layer in export.model.layers:
+            _as(layer.mixer, FusedMambaBlock if fused else ExportMambaBlock, horizon)
+        _as(export.model, ExportFastDPBackbone, timesteps, horizon)  # before Mish is swapped
+    for parent in export.modules():  # per module: nothing global is patched
+        for name, child in list(parent.named_children()):
+            if isinstance(child, nn.Mish):
+                setattr(parent, name, MishExpDiv())
+    return export
