@@ -16,7 +16,7 @@ from typer.testing import CliRunner
 
 from fastdp.data.normalizer import LimitsNormalizer
 from fastdp.deploy import OnnxInputError, OnnxPolicy, read_metadata, warm_graph_path
-from fastdp.export.graph import example_inputs, export_policy
+from fastdp.export import example_inputs, export_policy
 from fastdp.policy import FastDPPolicy, PolicyConfig
 
 TINY = dict(
@@ -83,11 +83,13 @@ def onnx_policy(path, **kwargs) -> OnnxPolicy:
     return OnnxPolicy(path, cache_dir=None, **kwargs)
 
 
+@pytest.mark.parametrize("fused", [False, True], ids=["stock", "fused"])
 @pytest.mark.parametrize("use_rgb, channels", [(False, 3), (False, 6), (True, 6)])
-def test_export_encoder_equals_encode_observation(use_rgb, channels):
-    """The export's rewritten encoder (normalization folded in, ReLU after the max) is the same
-    function as the policy's, for xyz clouds, xyz of an xyzrgb cloud, and xyzrgb."""
-    from fastdp.export.graph import _ObservationEncoder
+def test_export_encoder_equals_encode_observation(use_rgb, channels, fused):
+    """The export form's encoder (normalization folded in; fused: the PointNorm ops' torch
+    forward) is the same function as the policy's, for xyz clouds, xyz of an xyzrgb cloud, and
+    xyzrgb."""
+    from fastdp.export.forms import for_export
 
     cfg = PolicyConfig(**TINY, **VARIANTS["mamba"], use_rgb=use_rgb, point_dim=3 + 3 * use_rgb)
     rng = np.random.default_rng(3)
@@ -105,8 +107,36 @@ def test_export_encoder_equals_encode_observation(use_rgb, channels):
             policy.normalizer.normalize("point_cloud", cloud),
             policy.normalizer.normalize("agent_pos", agent_pos),
         )
-        got = _ObservationEncoder(policy)(cloud, agent_pos)
+        got = for_export(policy, [0], fused=fused).encode(cloud, agent_pos)
     assert got.shape == expected.shape
+    torch.testing.assert_close(got, expected, atol=1e-5, rtol=1e-5)
+
+
+@pytest.mark.parametrize("variant", ["mamba", "mamba-prior-eps", "unet"])
+def test_export_form_samples_as_the_policy_and_leaves_it_untouched(variant):
+    """for_export swaps pieces in a copy: its DDIM chunk equals the policy's own, and the policy
+    keeps its classes, activations and state dict (nothing is patched globally)."""
+    from fastdp.export.forms import for_export
+    from fastdp.policy.mamba import MambaBlock
+
+    policy = make_policy(variant)
+    state = {k: v.clone() for k, v in policy.state_dict().items()}
+    classes, mish = [type(m) for m in policy.modules()], torch.nn.functional.mish
+    timesteps = policy.scheduler.inference_timesteps(policy.config.num_inference_steps)
+    export = for_export(policy, timesteps)
+    assert [type(m) for m in policy.modules()] == classes
+    assert torch.nn.functional.mish is mish
+    assert policy.state_dict().keys() == state.keys()
+    assert all(torch.equal(v, state[k]) for k, v in policy.state_dict().items())
+    if variant.startswith("mamba"):
+        assert type(export.model.layers[0].mixer) is not MambaBlock
+    inputs = example_inputs(policy, batch=3, seed=4, warm=True)
+    with torch.no_grad():
+        cond = policy.encode(inputs["point_cloud"], inputs["agent_pos"])
+        prior = policy.normalizer.normalize("action", inputs["prior"])
+        cond = policy.condition(cond, prior)
+        expected = policy.sample(inputs["noise"], timesteps, cond)
+        got = export.sample(inputs["noise"], timesteps, cond)
     torch.testing.assert_close(got, expected, atol=1e-5, rtol=1e-5)
 
 
