@@ -1,11 +1,11 @@
-"""Which selective-scan formulation is fastest here: the time loop or the closed-form segment sum.
+"""What the selective scan (the token loop) costs here, forward and forward + backward.
 
     .venv/bin/python benchmarks/scan.py --threads 1 --out bench_out/scan.md
 
 Shapes of one FastDP Mamba block (d_inner 256, d_state 16), sequences of 8 and 32 tokens, batch 1
 (sampling) and 128 (training), forward under torch.inference_mode and forward + backward.
-Median CPU time per call of --reps (batch 1) / --reps-large (batch 128) calls, in brackets;
-segsum cases whose (b, t, s, d, n) tensor would exceed 0.5 GB are skipped.
+Median CPU time per call of --reps (batch 1) / --reps-large (batch 128) calls, in brackets.
+(The closed-form "segsum" scan was 7-100x slower at these lengths and is gone: docs/policy.md.)
 """
 
 from __future__ import annotations
@@ -61,10 +61,6 @@ def main() -> None:
                 cells = []
                 for method in SCAN_METHODS:
                     calls = args.reps if batch == 1 else args.reps_large
-                    gigabytes = batch * length**2 * 256 * 16 * 4 / 1e9  # segsum's decay tensor
-                    if method == "segsum" and gigabytes > 0.5:
-                        cells.append(f"skipped (needs > {gigabytes:.0f} GB)")
-                        continue
 
                     def call(method=method, backward=backward, x=x):
                         if not backward:
