@@ -287,7 +287,7 @@ def test_eval_cli_torch_and_onnx_play_the_same_episodes(tmp_path):
     from typer.testing import CliRunner
 
     from fastdp.cli.main import app
-    from fastdp.export.graph import export_run
+    from fastdp.export import export_run
 
     ckpt = tiny_checkpoint(tmp_path / "ckpt")
     args = ["--episodes", "2", "--steps", "8", "--prior", "plan"]

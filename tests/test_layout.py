@@ -18,7 +18,7 @@ ALLOWED = {
     "data": set(),
     "deploy": set(),
     "sources": {"envs", "data"},
-    "policy": {"data"},
+    "policy": {"data", "deploy"},  # deploy: the warm-start prior names (numpy only)
     "rollout": {"envs", "deploy"},
     "training": {"envs", "data", "policy", "rollout"},
     "export": {"data", "policy", "deploy"},

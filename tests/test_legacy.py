@@ -11,7 +11,7 @@ import pytest
 import torch
 
 from fastdp.deploy import OnnxPolicy
-from fastdp.export.graph import export_policy
+from fastdp.export import export_policy
 from fastdp.policy import FastDPPolicy
 
 LEGACY = Path(__file__).parent / "data" / "legacy"

@@ -12,7 +12,6 @@ from rich.table import Table
 
 from fastdp.errors import FastDPError
 
-BACKBONES = ("mamba", "unet")
 UNET_PRESETS = ("full", "small")
 DEVICES = ("auto", "cpu", "cuda")
 
@@ -127,6 +126,7 @@ def train_command(
     progress: bool = typer.Option(True, "--progress/--no-progress", help="Show a live bar."),
 ) -> None:
     """Train a policy on DATASET into RUN (checkpoints, metrics.jsonl, loss/success plots)."""
+    from fastdp.policy.config import BACKBONES
     from fastdp.training import train
 
     _choice(backbone, BACKBONES, "--backbone")

@@ -68,4 +68,5 @@ def config_from_dict(cls, data: dict, kind: str):
     return cls(**{k: tuple(v) if isinstance(v, list) else v for k, v in data.items()})
 
 
+BACKBONES = ("mamba", "unet")  # FastDP's Mamba denoiser, DP3's ConditionalUnet1D
 UNET_SMALL_DOWN_DIMS = (184, 368, 736)  # 35.7M params with Meta-World shapes (paper: 35.51M)

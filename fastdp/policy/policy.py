@@ -17,16 +17,14 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
+from fastdp.deploy.prior import WARMUP_PRIORS
 from fastdp.errors import FastDPError
 from fastdp.policy.checkpoint import read_checkpoint, save_policy, weights_mismatch
-from fastdp.policy.config import PolicyConfig
+from fastdp.policy.config import BACKBONES, PolicyConfig
 from fastdp.policy.encoder import DP3Encoder, PriorEncoder
 from fastdp.policy.mamba import FastDPBackbone
 from fastdp.policy.scheduler import DDIMScheduler
 from fastdp.policy.unet import ConditionalUnet1D, check_unet_horizon
-
-BACKBONES = ("mamba", "unet")
-WARMUP_PRIORS = ("history", "plan")
 
 
 def validate_config(config: PolicyConfig) -> None:
