@@ -1,13 +1,22 @@
-"""Warm-up ablation on a trained policy: closed-loop success vs policy latency per setting.
+"""Warm start vs cold start, paired and closed loop: success, latency and smoothness per setting.
 
-    python benchmarks/warmup.py RUN [--prior-run RUN2] [--episodes 20] [--out docs]
+    python benchmarks/warmup.py RUN [RUN ...] [--episodes 50] [--settings ...]
+        [--out benchmarks/results/warmup] [--workers 2] [--commit]
 
-Settings: cold 10 steps; warm 5 and 3 steps with prior `history` and `plan`, starting at the
-`matched` timestep; warm 5 steps starting at a schedule fraction; and, with --prior-run (a run
-trained with `condition_on_prior`), that policy cold and warm. Every setting plays the same
-episodes (same seeds, same noise streams). Writes OUT/warmup.md (table), OUT/warmup.json (all
-numbers) and OUT/warmup.png (success vs p50 latency). Latency is the policy call alone, per
-chunk (batch 1 with --workers 1), after the first calls.
+Every setting of a run plays the same episodes (env seeds SEED..SEED+E-1) with the same noise
+streams, so two settings differ only in how each chunk's denoising starts:
+
+    cold-N                 pure noise, N DDIM steps
+    warm-<prior>-N         from the prior chunk (history | plan), N steps from the matched timestep
+    warm-<prior>-N@F       the same from schedule fraction F (e.g. warm-history-5@0.3)
+    warm-random-N          control: a prior drawn uniformly in the action range, N steps
+
+Each warm-<prior>-N is compared with cold-N on the same episodes (difference and exact McNemar
+p-value), each cold-N with cold-10. Cells are written to OUT/bench.json after each one (`{"cells":
+[...]}`), with OUT/bench.md (tables) and OUT/bench.png; a rerun skips the cells already there
+(same run, task, setting, episodes and seed), and `--commit` commits OUT after every cell, so a
+long matrix survives an interrupted session. Latency: the policy call alone per chunk (batched over
+workers when --workers > 1), after the first calls. Smoothness: docs/evaluation.md.
 """
 
 from __future__ import annotations
@@ -17,49 +26,83 @@ import dataclasses
 import json
 import os
 import platform
+import re
+import subprocess
 import sys
 import time
+import zlib
 from pathlib import Path
+
+DEFAULT_SETTINGS = (
+    "cold-10 cold-5 cold-3 cold-2 cold-1 warm-history-5 warm-history-3 warm-history-2 "
+    "warm-history-1 warm-plan-5 warm-plan-3 warm-plan-2 warm-plan-1 warm-random-5"
+).split()
+SETTING = re.compile(r"^(?:cold-(\d+)|warm-(history|plan|random)-(\d+)(?:@([0-9.]+))?)$")
 
 
 @dataclasses.dataclass(frozen=True)
 class Setting:
     name: str
-    run: str  # "main" or "prior" (the --prior-run policy)
-    warmup: bool
-    steps: int  # denoising steps per chunk (cold: num_steps; warm: warmup_steps)
-    prior: str = "history"
-    start: str = "matched"
+    warm: bool
+    steps: int
+    prior: str = "history"  # history | plan | random
+    start: str = "matched"  # or a schedule fraction
+
+    @property
+    def control(self) -> str:
+        """The setting this one is paired with in the tables."""
+        return f"cold-{self.steps}" if self.warm else "cold-10"
 
 
-def settings(fraction: str, with_prior_run: bool) -> list[Setting]:
-    from fastdp.deploy.prior import WARMUP_PRIORS
+def parse_setting(name: str) -> Setting:
+    match = SETTING.match(name)
+    if not match:
+        sys.exit(f"unknown setting {name!r}: use cold-N, warm-history|plan|random-N[@fraction]")
+    cold_steps, prior, warm_steps, start = match.groups()
+    if cold_steps:
+        return Setting(name, False, int(cold_steps))
+    return Setting(name, True, int(warm_steps), prior, start or "matched")
 
-    out = [Setting("cold, 10 steps", "main", False, 10)]
-    for prior in WARMUP_PRIORS:
-        for steps in (5, 3):
-            out.append(Setting(f"warm {prior}, {steps} steps", "main", True, steps, prior))
-    out.append(Setting(f"warm history, 5 steps, start {fraction}", "main", True, 5, start=fraction))
-    if with_prior_run:
-        out.append(Setting("cond. on prior: cold, 10 steps", "prior", False, 10))
-        out.append(Setting("cond. on prior: warm history, 5 steps", "prior", True, 5))
-        out.append(Setting("cond. on prior: warm plan, 5 steps", "prior", True, 5, "plan"))
-    return out
+
+class RandomPrior:
+    """The runner callable with every prior replaced by one drawn uniformly in the action range.
+
+    The draw is seeded by the chunk's noise, so it is the same for any number of workers."""
+
+    def __init__(self, runner, low, high):
+        self.runner, self.low, self.high = runner, low, high
+
+    def __getattr__(self, name):
+        return getattr(self.runner, name)
+
+    def __call__(self, obs, prior=None, noise=None, prior_mask=None):
+        import numpy as np
+
+        if prior is not None:
+            prior = np.stack([
+                np.random.default_rng(zlib.crc32(row.tobytes())).uniform(
+                    self.low, self.high, row.shape
+                )
+                for row in noise
+            ]).astype(np.float32)  # fmt: skip
+        return self.runner(obs, prior, noise, prior_mask=prior_mask)
 
 
 def chunk_policy(policy, setting: Setting, device: str):
     """The runner callable for one setting (the policy rebuilt when the start point changes)."""
     from fastdp.policy import FastDPPolicy, TorchChunkPolicy
 
-    if setting.warmup and setting.start != policy.config.warmup_start:
+    if setting.warm and setting.start != policy.config.warmup_start:
         config = dataclasses.replace(policy.config, warmup_start=setting.start)
         rebuilt = FastDPPolicy(config, policy.normalizer)
         rebuilt.load_state_dict(policy.state_dict())
         policy = rebuilt.to(device).eval()
-    if setting.warmup:
-        runner = TorchChunkPolicy(policy, device=device, warmup=True, warmup_steps=setting.steps)
-    else:
-        runner = TorchChunkPolicy(policy, device=device, warmup=False, num_steps=setting.steps)
+    if not setting.warm:
+        return TorchChunkPolicy(policy, device=device, warmup=False, num_steps=setting.steps)
+    runner = TorchChunkPolicy(policy, device=device, warmup=True, warmup_steps=setting.steps)
+    if setting.prior == "random":
+        low, high = policy.normalizer.stats("action")
+        return RandomPrior(runner, low, high)
     runner.warmup_prior = setting.prior  # the runner builds the prior; the network is unchanged
     return runner
 
@@ -73,131 +116,239 @@ def machine() -> str:
                 break
     except OSError:
         pass
-    return f"{cpu}, {os.cpu_count()} logical CPUs, torch threads {_torch_threads()}"
+    return f"{cpu}, {os.cpu_count()} logical CPUs"
 
 
-def _torch_threads() -> int:
-    import torch
+def recipe(run: Path) -> dict:
+    """How the run was trained: its train config, epochs/steps/minutes done, dataset episodes."""
+    from fastdp.policy import read_run_config
 
-    return torch.get_num_threads()
+    config = read_run_config(run)
+    summary_path = run / "summary.json"
+    summary = json.loads(summary_path.read_text()) if summary_path.is_file() else {}
+    keep = ("epochs", "steps", "time_s", "samples_per_s", "stopped")
+    return {
+        "train": config.get("train"),
+        "dataset": config.get("dataset"),
+        "trained": {k: summary.get(k) for k in keep},
+    }
 
 
-def write_table(rows: list[dict], args, task: str, path: Path) -> None:
+def run_cell(policy, setting: Setting, task: str, env_kwargs: dict, args) -> dict:
+    from fastdp.rollout.evaluate import evaluate
+
+    started = time.perf_counter()
+    result = evaluate(
+        chunk_policy(policy, setting, args.device), task, episodes=args.episodes, seed=args.seed,
+        workers=args.workers, env_kwargs=env_kwargs, progress=False,
+    )  # fmt: skip
+    lat = result["latency_ms"]
+    return {
+        "task": task,
+        "setting": setting.name,
+        "protocol": "final",
+        "episodes": result["episodes"],
+        "successes": result["n_success"],
+        "success_rate": result["success_rate"],
+        "ci95": result["ci95"],
+        "latency_p50_ms": lat["p50"],
+        "latency_p95_ms": lat["p95"],
+        "latency_warm_p50_ms": lat["warm"]["p50"],
+        "smoothness": result["smoothness"],
+        "mean_steps_to_success": result["mean_steps_to_success"],
+        "n_errors": result["n_errors"],
+        "outcomes": [e["success"] for e in result["per_episode"]],
+        "seed": args.seed,
+        "workers": result["workers"],
+        "wall_s": time.perf_counter() - started,
+        **dataclasses.asdict(setting),
+    }
+
+
+def _key(cell: dict) -> tuple:
+    return (cell["run"], cell["task"], cell["setting"], cell["episodes"], cell["seed"])
+
+
+def write_outputs(cells: list[dict], out: Path) -> None:
+    (out / "bench.json").write_text(json.dumps({"cells": cells}, indent=1) + "\n")
+    (out / "bench.md").write_text(render_tables(cells))
+    write_plot(cells, out / "bench.png")
+
+
+def render_tables(cells: list[dict]) -> str:
+    from fastdp.rollout.stats import mcnemar_exact
+
     lines = [
-        f"Task `{task}`, {args.episodes} episodes per setting (env seeds {args.seed}.."
-        f"{args.seed + args.episodes - 1}, the same for every setting), workers {args.workers}.",
-        f"Machine: {machine()}. Command: `python benchmarks/warmup.py {' '.join(sys.argv[1:])}`.",
-        "Latency: the policy call alone, per chunk"
-        + (" (batched over workers)" if args.workers > 1 else ", batch 1")
-        + ", after the first 3 calls.",
+        "# Warm start vs cold start (closed loop, paired)",
         "",
-        "| setting | success | 95% CI | p50 ms | p95 ms | steps to success |",
-        "|---|---|---|---|---|---|",
+        "Made by `benchmarks/warmup.py`; every setting of a run plays the same episodes and noise.",
+        "Δ and p: this setting minus its control (warm-P-N vs cold-N, cold-N vs cold-10) on the",
+        "same episodes, exact McNemar. Jump: mean |Δa| across chunk boundaries; step: within",
+        "chunks. Latency: policy call p50 per chunk.",
     ]
-    for row in rows:
-        steps = row["mean_steps_to_success"]
-        lines.append(
-            f"| {row['setting']} | {row['n_success']}/{row['episodes']} "
-            f"({row['success_rate']:.0%}) | {row['ci95'][0]:.0%}-{row['ci95'][1]:.0%} "
-            f"| {row['p50_ms']:.1f} | {row['p95_ms']:.1f} | "
-            f"{'-' if steps is None else f'{steps:.0f}'} |"
-        )
-    path.write_text("\n".join(lines) + "\n")
+    for run in dict.fromkeys(c["run"] for c in cells):
+        rows = [c for c in cells if c["run"] == run]
+        by_name = {c["setting"]: c for c in rows}
+        first = rows[0]
+        trained = first.get("recipe", {}).get("trained", {})
+        lines += [
+            "",
+            f"## {first['task']} — `{run}`",
+            "",
+            f"Trained {trained.get('epochs')} epochs in {(trained.get('time_s') or 0) / 60:.0f} "
+            f"min; {first['episodes']} episodes per setting (env seeds {first['seed']}.."
+            f"{first['seed'] + first['episodes'] - 1}), {first['workers']} workers. "
+            f"Machine: {first.get('machine')}.",
+            "",
+            "| setting | success | 95% CI | Δ vs control | McNemar p | p50 ms | jump | step |",
+            "|---|---|---|---|---|---|---|---|",
+        ]
+        for c in rows:
+            control = by_name.get(Setting(**_setting_fields(c)).control)
+            delta = p = "–"
+            if (
+                control is not None
+                and control is not c
+                and len(control["outcomes"]) == len(c["outcomes"])
+            ):
+                test = mcnemar_exact(c["outcomes"], control["outcomes"])
+                diff = (c["successes"] - control["successes"]) / c["episodes"]
+                delta = f"{diff:+.0%} vs {control['setting']}"
+                p = f"{test['p_value']:.3f}"
+            sm = c["smoothness"]
+            lines.append(
+                f"| {c['setting']} | {c['successes']}/{c['episodes']} ({c['success_rate']:.0%}) | "
+                f"{c['ci95'][0]:.0%}–{c['ci95'][1]:.0%} | {delta} | {p} | "
+                f"{_fmt(c['latency_p50_ms'], '.1f')} | {_fmt(sm['boundary_jump'], '.3f')} | "
+                f"{_fmt(sm['step_change'], '.3f')} |"
+            )
+    return "\n".join(lines) + "\n"
 
 
-def write_plot(rows: list[dict], task: str, path: Path) -> None:
+def _setting_fields(cell: dict) -> dict:
+    return {f.name: cell[f.name] for f in dataclasses.fields(Setting)}
+
+
+def _fmt(value, spec: str) -> str:
+    return "–" if value is None else format(value, spec)
+
+
+def write_plot(cells: list[dict], path: Path) -> None:
+    """Success vs DDIM steps per run: cold and each prior as lines, Wilson CIs as bars."""
     import matplotlib
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    fig, ax = plt.subplots(figsize=(9, 4.5))
-    for row in rows:
-        rate, (lo, hi) = row["success_rate"], row["ci95"]
-        marker = "s" if row["run"] == "prior" else ("o" if row["warmup"] else "x")
-        ax.errorbar(
-            row["p50_ms"], rate, yerr=[[rate - lo], [hi - rate]], fmt=marker, capsize=3, ms=7,
-            label=row["setting"],
-        )  # fmt: skip
-    ax.legend(fontsize=8, loc="center left", bbox_to_anchor=(1.02, 0.5))
-    ax.set_xlabel("policy latency per chunk, p50 (ms)")
-    ax.set_ylabel("success rate (95% Wilson CI)")
-    ax.set_ylim(-0.05, 1.05)
-    ax.set_title(f"warm-up settings on {task}")
-    ax.grid(alpha=0.3)
+    runs = list(dict.fromkeys(c["run"] for c in cells))
+    fig, axes = plt.subplots(1, len(runs), figsize=(5 * len(runs), 4), squeeze=False)
+    for ax, run in zip(axes[0], runs, strict=True):
+        rows = [c for c in cells if c["run"] == run and c["start"] == "matched"]
+        for label in ("cold", "history", "plan", "random"):
+            line = sorted(
+                (c for c in rows if (c["prior"] if c["warm"] else "cold") == label),
+                key=lambda c: c["steps"],
+            )
+            if not line:
+                continue
+            x = [c["steps"] for c in line]
+            y = [c["success_rate"] for c in line]
+            err = [
+                [max(0.0, c["success_rate"] - c["ci95"][0]) for c in line],
+                [max(0.0, c["ci95"][1] - c["success_rate"]) for c in line],
+            ]
+            ax.errorbar(
+                x,
+                y,
+                yerr=err,
+                marker="o",
+                capsize=3,
+                label=label if label == "cold" else f"warm {label}",
+            )
+        ax.set_title(f"{rows[0]['task'] if rows else run}", fontsize=10)
+        ax.set_xlabel("DDIM steps per chunk")
+        ax.set_ylabel("success rate (95% Wilson CI)")
+        ax.set_ylim(-0.05, 1.05)
+        ax.grid(alpha=0.3)
+        ax.legend(fontsize=8)
     fig.tight_layout()
-    fig.savefig(path, dpi=120)
+    fig.savefig(path, dpi=110)
     plt.close(fig)
+
+
+def commit(out: Path, message: str) -> None:
+    """git add + commit OUT (a long matrix keeps its finished cells across sessions)."""
+    try:
+        subprocess.run(["git", "add", str(out)], check=True, capture_output=True)
+        subprocess.run(
+            ["git", "commit", "-qm", message, "--", str(out)], check=True, capture_output=True
+        )
+    except (OSError, subprocess.CalledProcessError) as exc:
+        print(f"warning: could not commit {out}: {exc}", file=sys.stderr)
 
 
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("run", help="trained run (or checkpoint) directory")
-    parser.add_argument("--prior-run", help="a second run trained with condition_on_prior")
-    parser.add_argument("--env", help="task id (default: the run's task)")
-    parser.add_argument("--episodes", type=int, default=20)
+    parser.add_argument("runs", nargs="+", help="trained run (or checkpoint) directories")
+    parser.add_argument("--settings", nargs="+", default=DEFAULT_SETTINGS)
+    parser.add_argument("--episodes", type=int, default=50)
     parser.add_argument("--seed", type=int, default=0)
-    parser.add_argument("--steps", type=int, default=None, help="max env steps per episode")
-    parser.add_argument("--workers", type=int, default=1)
-    parser.add_argument("--fraction", default="0.3", help="schedule fraction for the start row")
+    parser.add_argument("--workers", type=int, default=2)
     parser.add_argument("--device", default="cpu")
-    parser.add_argument("--threads", type=int, default=1, help="torch threads (latency rows)")
-    parser.add_argument("--out", default="docs", help="directory for warmup.md/.json/.png")
+    parser.add_argument("--threads", type=int, default=1, help="torch threads per policy call")
+    parser.add_argument("--out", default="benchmarks/results/warmup")
+    parser.add_argument("--commit", action="store_true", help="git commit OUT after every cell")
     args = parser.parse_args()
+    settings = [parse_setting(name) for name in args.settings]
 
     import torch
 
-    from fastdp.policy import FastDPPolicy
-    from fastdp.policy.checkpoint import read_run_config
-    from fastdp.rollout.evaluate import check_env_fits, evaluate
+    from fastdp.policy import FastDPPolicy, read_run_config
+    from fastdp.rollout.evaluate import check_env_fits
 
     torch.set_num_threads(args.threads)
-    run_config = read_run_config(args.run)
-    task = args.env or run_config.get("task")
-    if not task:
-        sys.exit("the run names no task; pass --env")
-    policies = {"main": FastDPPolicy.from_pretrained(args.run, device=args.device)}
-    if args.prior_run:
-        policies["prior"] = FastDPPolicy.from_pretrained(args.prior_run, device=args.device)
-    env_kwargs = check_env_fits(run_config.get("policy", {}), task)
-    rows = []
-    for setting in settings(args.fraction, "prior" in policies):
-        started = time.perf_counter()
-        runner = chunk_policy(policies[setting.run], setting, args.device)
-        result = evaluate(
-            runner,
-            task,
-            episodes=args.episodes,
-            seed=args.seed,
-            workers=args.workers,
-            env_kwargs=env_kwargs,
-            max_episode_steps=args.steps,
-            progress=False,
-        )
-        lat = result["latency_ms"]
-        row = {
-            "setting": setting.name,
-            **dataclasses.asdict(setting),
-            **{k: result[k] for k in ("episodes", "n_success", "success_rate", "ci95")},
-            "mean_steps_to_success": result["mean_steps_to_success"],
-            "p50_ms": lat["p50"],
-            "p95_ms": lat["p95"],
-            "latency_ms": lat,
-            "n_errors": result["n_errors"],
-            "wall_s": time.perf_counter() - started,
-        }
-        rows.append(row)
-        print(
-            f"{setting.name:<42} success {row['n_success']:>3}/{row['episodes']:<3} "
-            f"p50 {row['p50_ms']:7.1f} ms  p95 {row['p95_ms']:7.1f} ms  ({row['wall_s']:.0f} s)",
-            flush=True,
-        )
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
-    (out / "warmup.json").write_text(json.dumps({"task": task, "rows": rows}, indent=2) + "\n")
-    write_table(rows, args, task, out / "warmup.md")
-    write_plot(rows, task, out / "warmup.png")
-    print(f"wrote {out / 'warmup.md'}, {out / 'warmup.json'}, {out / 'warmup.png'}")
+    cells = (
+        json.loads((out / "bench.json").read_text())["cells"]
+        if (out / "bench.json").is_file()
+        else []
+    )
+    done = {_key(c) for c in cells}
+    for run_arg in args.runs:
+        run = Path(run_arg)
+        config = read_run_config(run)
+        task = config.get("task") or sys.exit(f"{run} names no task")
+        policy = FastDPPolicy.from_pretrained(run, device=args.device)
+        env_kwargs = check_env_fits(config.get("policy", {}), task)
+        for setting in settings:
+            key = (run.name, task, setting.name, args.episodes, args.seed)
+            if key in done:
+                print(f"{task} {setting.name}: done already, skipped")
+                continue
+            cell = run_cell(policy, setting, task, env_kwargs, args)
+            cell.update(
+                run=run.name,
+                path=str(run),
+                machine=machine(),
+                recipe=recipe(run),
+                command=" ".join(sys.argv),
+            )
+            cells.append(cell)
+            done.add(key)
+            write_outputs(cells, out)
+            print(
+                f"{task} {setting.name:<18} {cell['successes']:>3}/{cell['episodes']:<3} "
+                f"p50 {_fmt(cell['latency_p50_ms'], '6.1f')} ms  jump "
+                f"{_fmt(cell['smoothness']['boundary_jump'], '.3f')}  ({cell['wall_s']:.0f} s)",
+                flush=True,
+            )
+            if args.commit:
+                commit(
+                    out,
+                    f"bench warmup: {task} {setting.name} ({cell['successes']}/{cell['episodes']})",
+                )
+    print(f"wrote {out / 'bench.json'}, {out / 'bench.md'}, {out / 'bench.png'}")
 
 
 if __name__ == "__main__":  # the guard matters: eval workers are spawned processes

@@ -12,8 +12,14 @@ import gymnasium as gym
 import numpy as np
 
 from fastdp.errors import FastDPError
-from fastdp.rollout.runner import ChunkEnvFactory, EpisodeResult, PolicyCall, run_episodes
-from fastdp.rollout.stats import latency_stats, wilson_interval
+from fastdp.rollout.runner import (
+    ChunkEnvFactory,
+    ChunkEvent,
+    EpisodeResult,
+    PolicyCall,
+    run_episodes,
+)
+from fastdp.rollout.stats import action_smoothness, latency_stats, wilson_interval
 from fastdp.rollout.video import VIDEO_SIZE, write_video
 
 __all__ = ["check_env_fits", "check_policy_fits", "evaluate", "latency_stats", "wilson_interval"]
@@ -27,6 +33,7 @@ def summarize(
     n_success = sum(r.success for r in results)
     lo, hi = wilson_interval(n_success, n)
     steps = [r.steps_to_success for r in results if r.success]
+    smooth = [action_smoothness(r.actions, r.chunk_starts) for r in results]
     return {
         "task": task_id,
         "episodes": n,
@@ -37,6 +44,10 @@ def summarize(
         "mean_return": float(np.mean([r.episode_return for r in results])) if n else None,
         "n_errors": sum(r.error is not None for r in results),
         "latency_ms": latency_stats(calls, workers),
+        "smoothness": {
+            key: _mean_defined([s[key] for s in smooth])
+            for key in ("step_change", "boundary_jump", "jerk")
+        },
         "per_episode": [
             {
                 "seed": r.seed,
@@ -46,11 +57,17 @@ def summarize(
                 "steps": r.steps,
                 "error": r.error,
                 "initial_obs_digest": r.initial_obs_digest,
+                **s,
             }
-            for r in results
+            for r, s in zip(results, smooth, strict=True)
         ],
         "videos": [],
     }
+
+
+def _mean_defined(values: list[float | None]) -> float | None:
+    kept = [v for v in values if v is not None]
+    return float(np.mean(kept)) if kept else None
 
 
 def _policy_description(policy) -> dict:
@@ -73,6 +90,7 @@ def evaluate(
     *,
     wrappers: Sequence[Callable[[gym.Env], gym.Env]] = (),
     make_base: Callable[[], gym.Env] | None = None,
+    on_chunk: Callable[[ChunkEvent], None] | None = None,
 ) -> dict:
     """Run `episodes` closed-loop episodes of `policy` on `task_id`; see docs/evaluation.md.
 
@@ -80,6 +98,7 @@ def evaluate(
     and noise from its own generator, so results do not depend on `workers`. With `out_dir`,
     writes results.json there and the first `videos` episodes as MP4s under out_dir/videos/.
     wrappers: applied to each base env (fault injection); make_base: replaces `make_env` (tests).
+    on_chunk: called with each `ChunkEvent` (what a Rerun recording of the rollouts draws).
     """
     from fastdp.envs import get_task, make_env
 
@@ -129,8 +148,9 @@ def evaluate(
             advance(result)
 
         results, calls = run_episodes(
-            policy, factory, episodes, seed=seed, workers=workers, on_episode_end=on_episode_end
-        )
+            policy, factory, episodes, seed=seed, workers=workers,
+            on_episode_end=on_episode_end, on_chunk=on_chunk,
+        )  # fmt: skip
     summary = summarize(task_id, results, calls, workers)
     summary["videos"] = sorted(video_paths)
     summary.update(

@@ -202,6 +202,10 @@ class EpisodeResult:
     error: str | None = None
     initial_obs_digest: str | None = None
     frames: list[tuple[int, np.ndarray, bool]] = field(default_factory=list)
+    actions: list[np.ndarray] = field(default_factory=list)  # every action executed, each (A,)
+    chunk_starts: list[int] = field(
+        default_factory=list
+    )  # where each chunk begins in `actions`
 
 
 @dataclass
@@ -213,6 +217,22 @@ class PolicyCall:
     ms: float
 
 
+@dataclass
+class ChunkEvent:
+    """One episode's share of one policy call, handed to `run_episodes(on_chunk=...)`."""
+
+    episode: int  # episode index
+    step: int  # env steps of the episode before this chunk
+    obs: dict[str, np.ndarray]  # what the policy saw, each (T_o, ...)
+    chunk: np.ndarray  # (T_p, A): the predicted chunk
+    n_executed: int  # how many of its actions the env executed
+    warm: bool  # warm-started from a prior (else a cold start)
+    ms: float  # latency of the (batched) call
+    success: bool  # the episode has succeeded by the end of this chunk
+    done: bool  # the episode ended with this chunk
+    error: str | None = None
+
+
 class EpisodeState:
     """Per-row bookkeeping for the episode being played: noise, executed actions, last chunk."""
 
@@ -220,7 +240,7 @@ class EpisodeState:
         self.result = EpisodeResult(index=index, seed=seed + index)
         self.rng = np.random.default_rng([seed, index])
         self.horizon = horizon
-        self.executed: list[np.ndarray] = []  # every action executed so far, each (A,)
+        self.executed = self.result.actions  # every action executed so far, each (A,)
         self.last_chunk: np.ndarray | None = None  # (T_p, A)
         self.last_chunk_executed = 0
 
@@ -235,6 +255,7 @@ class EpisodeState:
         r = self.result
         self.last_chunk = chunk
         self.last_chunk_executed = len(log.actions)
+        self.result.chunk_starts.append(len(self.executed))
         self.executed.extend(log.actions)
         r.n_chunks += 1
         self._absorb_steps(log)
@@ -284,10 +305,12 @@ def _call_policy(policy, obs: dict, priors: list, noise: np.ndarray):
 class _Rollout:
     """The runner's loop state: which episode each vector-env row plays, results, timed calls."""
 
-    def __init__(self, policy, envs, episodes: int, seed: int, workers: int, on_episode_end):
+    def __init__(
+        self, policy, envs, episodes: int, seed: int, workers: int, on_episode_end, on_chunk=None
+    ):
         self.policy, self.envs = policy, envs
         self.episodes, self.seed, self.workers = episodes, seed, workers
-        self.on_episode_end = on_episode_end
+        self.on_episode_end, self.on_chunk = on_episode_end, on_chunk
         self.use_prior = bool(getattr(policy, "warmup", False))
         self.prior_kind = getattr(policy, "warmup_prior", "history")
         self.horizon = int(policy.horizon)
@@ -356,11 +379,18 @@ class _Rollout:
         self.obs = {k: v.copy() for k, v in new_obs.items()}
         ended = np.zeros(self.workers, dtype=bool)
         for i, r in enumerate(active):
-            self.rows[r].absorb(chunks[i], _info_at(infos, "step_log", r) or StepLog())
+            state, steps_before = self.rows[r], self.rows[r].result.steps
+            state.absorb(chunks[i], _info_at(infos, "step_log", r) or StepLog())
             error = _info_at(infos, "error", r)
-            if error is not None or terminated[r] or truncated[r]:
+            ended[r] = error is not None or bool(terminated[r] or truncated[r])
+            if self.on_chunk is not None:
+                row_obs = {k: v[i] for k, v in batch_obs.items()}
+                self.on_chunk(ChunkEvent(state.result.index, steps_before, row_obs, chunks[i],
+                                         state.last_chunk_executed, priors[i] is not None, ms,
+                                         state.result.success and error is None, bool(ended[r]),
+                                         error))  # fmt: skip
+            if ended[r]:
                 self.finish(r, error)
-                ended[r] = True
         if ended.any():
             self.assign(ended)
 
@@ -372,19 +402,21 @@ def run_episodes(
     seed: int = 0,
     workers: int = 1,
     on_episode_end: Callable[[EpisodeResult], None] | None = None,
+    on_chunk: Callable[[ChunkEvent], None] | None = None,
 ) -> tuple[list[EpisodeResult], list[PolicyCall]]:
     """Play `episodes` episodes with `policy` on `workers` envs; results ordered by episode index.
 
     policy: the runner callable `policy(obs, prior, noise[, prior_mask]) -> (B, T_p, A)` with
     attributes `n_obs_steps, horizon, n_action_steps` and optionally `action_dim`, `warmup`
     (pass priors at all) and `warmup_prior` ("history" | "plan").
+    on_chunk: called with a `ChunkEvent` for every episode's share of every policy call.
     """
     if seed < 0:
         raise ValueError("seed must be >= 0")
     workers = max(1, min(workers, episodes))
     envs = make_vector_env(factory, workers)
     try:
-        rollout = _Rollout(policy, envs, episodes, seed, workers, on_episode_end)
+        rollout = _Rollout(policy, envs, episodes, seed, workers, on_episode_end, on_chunk)
         rollout.assign(np.ones(workers, dtype=bool))
         while active := rollout.refill():
             rollout.step(active)

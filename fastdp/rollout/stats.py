@@ -51,3 +51,45 @@ def latency_stats(
     stats["cold"] = _percentiles([c.ms for c in kept if c.n_warm == 0])
     stats["warm"] = _percentiles([c.ms for c in kept if c.n_warm == c.batch])
     return stats
+
+
+def action_smoothness(actions: Sequence[np.ndarray], chunk_starts: Sequence[int]) -> dict:
+    """How smoothly an episode's executed actions change, each a mean Euclidean norm:
+
+    `step_change`: |a_t - a_{t-1}| between consecutive steps of the same chunk;
+    `boundary_jump`: the same across chunk boundaries (first action of a chunk minus the last
+    one executed before it) — what a warm start is expected to shrink;
+    `jerk`: |a_t - 2 a_{t-1} + a_{t-2}| over the whole episode. None where undefined.
+    """
+    if len(actions) < 2:
+        return {"step_change": None, "boundary_jump": None, "jerk": None}
+    a = np.asarray(actions, dtype=np.float64)  # (T, A)
+    change = np.linalg.norm(np.diff(a, axis=0), axis=1)  # (T - 1,): change[i] is a[i+1] - a[i]
+    boundary = np.zeros(len(change), dtype=bool)
+    starts = [s for s in chunk_starts if 0 < s < len(a)]
+    boundary[[s - 1 for s in starts]] = True
+
+    def mean(x: np.ndarray) -> float | None:
+        return float(x.mean()) if x.size else None
+
+    jerk = np.linalg.norm(np.diff(a, n=2, axis=0), axis=1) if len(a) > 2 else np.zeros(0)
+    return {
+        "step_change": mean(change[~boundary]),
+        "boundary_jump": mean(change[boundary]),
+        "jerk": mean(jerk),
+    }
+
+
+def mcnemar_exact(first: Sequence[bool], second: Sequence[bool]) -> dict:
+    """Exact McNemar test on paired binary outcomes (the same episodes under two settings).
+
+    Returns `first_only` / `second_only` (discordant pairs) and the two-sided p-value: twice the
+    binomial(first_only + second_only, 1/2) tail of the smaller count, capped at 1.
+    """
+    if len(first) != len(second):
+        raise ValueError(f"paired outcomes need equal lengths, got {len(first)} and {len(second)}")
+    first_only = sum(bool(a) and not bool(b) for a, b in zip(first, second, strict=True))
+    second_only = sum(bool(b) and not bool(a) for a, b in zip(first, second, strict=True))
+    n, k = first_only + second_only, min(first_only, second_only)
+    tail = sum(math.comb(n, i) for i in range(k + 1)) / 2**n if n else 1.0
+    return {"first_only": first_only, "second_only": second_only, "p_value": min(1.0, 2 * tail)}
