@@ -23,7 +23,7 @@ ALLOWED = {
     "training": {"envs", "data", "policy", "rollout"},
     "export": {"data", "policy", "deploy"},
 }
-SHARED = {"errors", "progress"}
+SHARED = {"errors", "geometry", "progress"}
 MAX_FILE_LINES = 450
 MAX_FUNCTION_LINES = 80
 

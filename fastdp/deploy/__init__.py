@@ -1,7 +1,9 @@
 """Deployment runtime: exported policies on numpy + onnxruntime only (`OnnxPolicy`), the
-warm-start prior rule (`prior`, also used by the eval runner) and the fused-op library (`ops`).
+warm-start prior rule (`prior`, also used by the eval runner), the fused-op library (`ops`) and
+a robot camera's depth frame -> observation cloud (`camera.DepthToCloud`).
 
-Imports no other fastdp subpackage (only fastdp.errors) and never torch.
+Imports no other fastdp subpackage (only the shared fastdp.errors and fastdp.geometry) and
+never torch.
 """
 
 from fastdp.deploy.prior import WARMUP_PRIORS, warm_start_prior

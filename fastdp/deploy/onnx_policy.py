@@ -21,6 +21,7 @@ from __future__ import annotations
 import hashlib
 import os
 import platform
+import warnings
 from collections import deque
 from collections.abc import Mapping, Sequence
 from pathlib import Path
@@ -29,7 +30,7 @@ from typing import Any
 import numpy as np
 import onnxruntime as ort
 
-from fastdp.deploy.ops import fastdp_cache_dir, library_path, uses_scan_op
+from fastdp.deploy.ops import fastdp_cache_dir, library_path, stock_graph_path, uses_scan_op
 from fastdp.deploy.prior import warm_start_prior
 from fastdp.errors import FastDPError
 
@@ -39,6 +40,46 @@ OBS_KEYS = ("point_cloud", "agent_pos")
 
 class OnnxInputError(FastDPError, ValueError):
     """Input that does not fit the exported graph (both a ValueError and a FastDPError)."""
+
+
+class StockFallbackWarning(UserWarning):
+    """A fused export runs its stock-op twin: the custom-op library could not be built here."""
+
+
+def _run(session: ort.InferenceSession, feeds: dict[str, np.ndarray], path: Path) -> np.ndarray:
+    """The graph's actions; FastDPError when onnxruntime or a custom op refuses, or the actions
+    are not all finite (a corrupt file: a robot must get an error, never a NaN)."""
+    try:
+        actions = session.run(["actions"], feeds)[0]
+    except Exception as exc:  # onnxruntime's own types: Fail, InvalidArgument, RuntimeException
+        first = (str(exc).strip().splitlines() or ["no message"])[0]
+        raise FastDPError(f"{path.name} failed to run: {first}") from exc
+    if not np.isfinite(actions).all():
+        raise FastDPError(
+            f"{path.name} returned non-finite actions for finite inputs: the file is corrupt"
+        )
+    return actions
+
+
+def _choose_graphs(path: Path) -> tuple[Path, bool]:
+    """The graph to run for the export at `path`, and whether it is the stock-op fallback: a
+    fused export whose op library cannot be built here runs its `.stock.onnx` twin (one
+    warning); an export without a twin (older ones) raises the build error."""
+    if not path.is_file() or not uses_scan_op(path):
+        return path, False
+    try:
+        library_path()
+        return path, False
+    except FastDPError as exc:
+        stock = stock_graph_path(path)
+        if not stock.is_file():
+            raise
+        warnings.warn(
+            f"{exc}; running the stock-op graph {stock.name} instead (same actions, slower)",
+            StockFallbackWarning,
+            stacklevel=3,
+        )
+        return stock, True
 
 
 def warm_graph_path(path: str | Path) -> Path:
@@ -90,7 +131,8 @@ def _open_session(
             str(path), options, providers=list(providers or ["CPUExecutionProvider"])
         )
     except Exception as exc:  # onnxruntime raises its own exception types for unreadable models
-        raise FastDPError(f"{path} is not a loadable ONNX model ({exc})") from exc
+        first = (str(exc).strip().splitlines() or ["no message"])[0]  # one line for the CLI
+        raise FastDPError(f"{path} is not a loadable ONNX model ({first})") from exc
 
 
 def _cached_session(
@@ -155,7 +197,9 @@ class OnnxPolicy:
         self.path = Path(path)
         cache = fastdp_cache_dir("onnxruntime") if cache_dir == "default" else cache_dir
         cache = Path(cache) if cache is not None else None
-        self._cold, cold_cached = _cached_session(self.path, threads, providers, cache)
+        # graph_path: what runs (the stock-op twin when the fused ops cannot be built here)
+        self.graph_path, self.stock_fallback = _choose_graphs(self.path)
+        self._cold, cold_cached = _cached_session(self.graph_path, threads, providers, cache)
         self.optimized_paths: dict[str, Path] = {"cold": cold_cached} if cold_cached else {}
         self.metadata = _check_metadata(self._cold, self.path)
         meta = self.metadata
@@ -183,6 +227,8 @@ class OnnxPolicy:
                     f"warm-start graph {warm_path.name} is missing beside {self.path.name}; "
                     "copy both files of the export"
                 )
+            if self.stock_fallback:
+                warm_path = stock_graph_path(warm_path)
             self._warm, warm_cached = _cached_session(warm_path, threads, providers, cache)
             if warm_cached:
                 self.optimized_paths["warm"] = warm_cached
@@ -211,21 +257,23 @@ class OnnxPolicy:
             noise = self._rng.standard_normal(chunk_shape, dtype=np.float32)
         noise = _as_float32("noise", noise, chunk_shape)
         feeds = {"point_cloud": point_cloud, "agent_pos": agent_pos, "noise": noise}
+        cold, warm = self.graph_path, warm_graph_path(self.path)
+        warm = stock_graph_path(warm) if self.stock_fallback else warm
         if prior is None or not self.warmup:
-            return self._cold.run(["actions"], feeds)[0]
+            return _run(self._cold, feeds, cold)
         prior = _as_float32("prior", prior, chunk_shape)
         if prior_mask is None:
-            return self._warm.run(["actions"], {**feeds, "prior": prior})[0]
+            return _run(self._warm, {**feeds, "prior": prior}, warm)
         mask = np.asarray(prior_mask)
         if mask.shape != (batch,) or mask.dtype != np.bool_:
             raise OnnxInputError(f"prior_mask must be a bool array of shape ({batch},)")
         out = np.empty(chunk_shape, dtype=np.float32)
         if mask.any():
             rows = {k: v[mask] for k, v in feeds.items()}
-            out[mask] = self._warm.run(["actions"], {**rows, "prior": prior[mask]})[0]
+            out[mask] = _run(self._warm, {**rows, "prior": prior[mask]}, warm)
         if not mask.all():
             rows = {k: v[~mask] for k, v in feeds.items()}
-            out[~mask] = self._cold.run(["actions"], rows)[0]
+            out[~mask] = _run(self._cold, rows, cold)
         return out
 
     def _check_obs(self, obs: Mapping[str, Any]) -> tuple[np.ndarray, np.ndarray]:

@@ -3,7 +3,8 @@
 Per step: render depth (and rgb when asked) offscreen from one camera with a reused
 `mujoco.Renderer`, back-project every pixel with the camera's intrinsics (fovy) and extrinsics
 (`cam_xpos`, `cam_xmat`) to world xyz, drop background and points outside a workspace box, then
-downsample to a fixed number of points by farthest point sampling (`fpsample`) or uniformly.
+downsample to a fixed number of points by farthest point sampling (`fpsample`) or uniformly. The
+geometry is `fastdp.geometry`'s, which the robot runtime (`fastdp.deploy.camera`) uses too.
 """
 
 from __future__ import annotations
@@ -13,15 +14,17 @@ import weakref
 from collections.abc import Callable
 from typing import Any
 
-import fpsample
 import gymnasium as gym
 import mujoco
 import numpy as np
 
+from fastdp import geometry
 from fastdp.envs.gl import gl_error_message, prepare_gl
 from fastdp.errors import FastDPError
+from fastdp.geometry import SAMPLERS, Intrinsics, crop_mask, depth_to_world, sample_indices
 
-SAMPLERS = ("fps", "uniform")
+__all__ = ["SAMPLERS", "PointCloudObservation", "camera_rays", "crop_mask", "depth_to_world"]
+__all__ += ["sample_indices"]
 # DP3's observation: 512 points from a 128x128 depth frame; RGB frames for videos are 256x256
 NUM_POINTS = 512
 RENDER_SIZE = 128
@@ -40,56 +43,9 @@ def _close_all_renderers() -> None:
 
 
 def camera_rays(fovy_deg: float, width: int, height: int) -> np.ndarray:
-    """Per-pixel ray directions in the camera frame, scaled so that their z is -1.
-
-    MuJoCo cameras look along their local -z with +y up; `fovy` is the vertical field of view
-    and pixels are square. Row 0 is the top of the image (as `mujoco.Renderer` returns it).
-    Returns (H * W, 3) float64, row-major over (row, column).
-    """
-    focal = 0.5 * height / np.tan(np.deg2rad(fovy_deg) / 2.0)
-    cols = (np.arange(width) + 0.5 - 0.5 * width) / focal  # (W,)
-    rows = (np.arange(height) + 0.5 - 0.5 * height) / focal  # (H,)
-    x = np.broadcast_to(cols[None, :], (height, width))
-    y = np.broadcast_to(-rows[:, None], (height, width))
-    z = np.full((height, width), -1.0)
-    return np.stack([x, y, z], axis=-1).reshape(-1, 3)
-
-
-def depth_to_world(
-    depth: np.ndarray, rays: np.ndarray, cam_pos: np.ndarray, cam_mat: np.ndarray
-) -> np.ndarray:
-    """Back-project a depth image (distance along the optical axis) to world xyz.
-
-    depth (H, W) or (H * W,); rays (H * W, 3) from `camera_rays`; cam_pos (3,); cam_mat (3, 3)
-    with the camera axes as columns (MuJoCo's `cam_xmat`). Returns (H * W, 3) float32.
-    """
-    points_cam = rays * depth.reshape(-1, 1)  # (HW, 3) camera frame
-    return (points_cam @ cam_mat.T + cam_pos).astype(np.float32)
-
-
-def crop_mask(points: np.ndarray, low: np.ndarray, high: np.ndarray) -> np.ndarray:
-    """Boolean mask of the points (N, >=3) whose xyz lie inside the box [low, high]."""
-    xyz = points[:, :3]
-    return np.all((xyz >= low) & (xyz <= high), axis=1)
-
-
-def sample_indices(
-    xyz: np.ndarray, num_points: int, sampler: str, rng: np.random.Generator
-) -> np.ndarray:
-    """Indices of `num_points` of the points xyz (M, 3), padded by repetition when M is smaller.
-
-    "fps": farthest point sampling (bucket QuickFPS from `fpsample`, started at point 0, so it
-    is deterministic); "uniform": a uniform random subset drawn with `rng`.
-    """
-    total = xyz.shape[0]
-    if total <= num_points:
-        return np.resize(np.arange(total), num_points)  # repeats 0..M-1 cyclically
-    if sampler == "fps":
-        # h=5 buckets: the fastest setting measured for the 2k-16k points a 128x128 view gives.
-        return fpsample.bucket_fps_kdline_sampling(xyz, num_points, h=5, start_idx=0).astype(
-            np.int64
-        )
-    return np.sort(rng.choice(total, size=num_points, replace=False))
+    """Per-pixel ray directions of a MuJoCo camera (looks along its local -z, +y up, vertical
+    field of view `fovy`), scaled so that their z is -1: (H * W, 3) float64, row-major."""
+    return geometry.camera_rays(Intrinsics.from_fovy(fovy_deg, width, height), "opengl")
 
 
 def _default_agent_pos(env: gym.Env) -> np.ndarray:
@@ -222,21 +178,11 @@ class PointCloudObservation(gym.Wrapper):
             data.cam_xpos[self.camera_id],
             data.cam_xmat[self.camera_id].reshape(3, 3),
         )  # (HW, 3)
-        keep = depth < self._far
-        if self.crop is not None:
-            keep &= crop_mask(xyz, *self.crop)
-        points = xyz[keep]  # (M, 3)
+        points = xyz[depth < self._far]  # (M, 3): the far plane is background
         if self.use_rgb:
-            colors = rgb.reshape(-1, 3)[keep].astype(np.float32)  # (M, 3)
+            colors = rgb.reshape(-1, 3)[depth < self._far].astype(np.float32)  # (M, 3)
             points = np.concatenate([points, colors], axis=1)  # (M, 6)
-        if points.shape[0] == 0:  # nothing in view: a valid, constant cloud at the box centre
-            centre = (
-                np.zeros(3, np.float32) if self.crop is None else (self.crop[0] + self.crop[1]) / 2
-            )
-            points = np.zeros((1, points.shape[1]), np.float32)
-            points[0, :3] = centre
-        index = sample_indices(points[:, :3], self.num_points, self.sampler, self._rng)
-        return np.ascontiguousarray(points[index])
+        return geometry.downsample(points, self.num_points, self.crop, self.sampler, self._rng)
 
     def _observation(self) -> dict[str, np.ndarray]:
         size = self.render_size

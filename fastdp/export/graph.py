@@ -63,17 +63,22 @@ def export_policy(
     task: str | None = None,
     verify: bool = True,
     fused_scan: bool = False,
+    cloud: dict | None = None,
 ) -> ExportResult:
     """Write `out` (cold graph) and, with warm-up, `out`'s `.warm.onnx` sibling; check and verify.
 
     num_steps / warmup_steps: DDIM steps of cold / warm chunks (default: the policy config's);
     warmup: export the warm graph (default: config.warmup); verify: compare with predict_action;
     fused_scan: one `ai.fastdp::MambaInner` custom-op node per Mamba block and the PointNorm ops
-    in the encoder (fastdp.deploy builds their library with the system C compiler on load).
+    in the encoder (fastdp.deploy builds their library with the system C compiler on load), and
+    the same graphs in stock ops beside them (`x.stock.onnx`, the no-compiler fallback);
+    cloud: the training cloud's `crop_low`, `crop_high` (xyz) and `sampler`, written as the
+    `cloud_*` metadata that `fastdp.deploy.camera.DepthToCloud.from_metadata` reads.
     """
     import onnx
 
     from fastdp.deploy.onnx_policy import warm_graph_path
+    from fastdp.deploy.ops import stock_graph_path
 
     out = Path(out)
     if out.suffix != ".onnx":
@@ -94,12 +99,16 @@ def export_policy(
         start, cfg.warmup_steps if warmup_steps is None else warmup_steps
     )
     metadata = _metadata(policy, task, cold_steps, warmup, warm_steps, opset, fused_scan)
+    for key, value in (cloud or {}).items():  # crop_low/crop_high (3 floats), sampler
+        text = ",".join(map(str, np.asarray(value).tolist())) if key != "sampler" else value
+        metadata[f"cloud_{key}"] = str(text)
     out.parent.mkdir(parents=True, exist_ok=True)
     plans = [("cold", out, cold_steps)]
     if warmup:
         plans.append(("warm", warm_graph_path(out), warm_steps))
-    elif warm_graph_path(out).exists():
-        warm_graph_path(out).unlink()  # a stale warm graph of an earlier export would be loaded
+    else:  # a stale warm graph (and its stock twin) of an earlier export would be loaded
+        for stale in (warm_graph_path(out), stock_graph_path(warm_graph_path(out))):
+            stale.unlink(missing_ok=True)
     graphs = []
     for kind, path, timesteps in plans:
         graph = ChunkGraph(policy, timesteps, warm=kind == "warm", fused_scan=fused_scan).eval()
@@ -107,8 +116,26 @@ def export_policy(
         model = onnx.load(str(path))
         onnx.checker.check_model(model, full_check=True)
         graphs.append(ExportedGraph(kind, path, len(timesteps), timesteps, len(model.graph.node)))
+        _write_stock_twin(policy, path, kind, timesteps, opset, metadata, fused_scan)
     _inspect(policy, graphs, out, verify)
     return ExportResult(graphs, metadata)
+
+
+def _write_stock_twin(policy, path, kind, timesteps, opset, metadata, fused_scan) -> None:
+    """Beside a fused graph, the same graph in stock ops (`x.stock.onnx`): what OnnxPolicy runs
+    where the custom-op library cannot be built (no C compiler). Removes a stale one otherwise."""
+    import onnx
+
+    from fastdp.deploy.ops import stock_graph_path
+
+    stock = stock_graph_path(path)
+    if not fused_scan:
+        stock.unlink(missing_ok=True)
+        return
+    graph = ChunkGraph(policy, timesteps, warm=kind == "warm", fused_scan=False).eval()
+    twin = {**metadata, "graph": kind, "fused_scan": "false", "stock_twin_of": path.name}
+    _export_graph(graph, stock, kind, opset, twin, False)
+    onnx.checker.check_model(onnx.load(str(stock)), full_check=True)
 
 
 def _metadata(policy, task, cold_steps, warmup, warm_steps, opset, fused_scan) -> dict[str, str]:
@@ -142,6 +169,7 @@ def _metadata(policy, task, cold_steps, warmup, warm_steps, opset, fused_scan) -
         "prediction_type": cfg.prediction_type,
         "opset": opset,
         "fused_scan": "true" if fused_scan else "false",
+        "stock_fallback": "true" if fused_scan else "false",  # x.stock.onnx beside a fused x.onnx
     }
     return {key: str(value) for key, value in metadata.items()}
 

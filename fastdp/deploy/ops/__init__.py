@@ -6,12 +6,15 @@ node each (causal conv, x/dt projections, selective scan, gate: everything betwe
 out_proj) instead of ~40 stock nodes (docs/deployment.md). onnxruntime runs such a graph once the
 op's shared library is registered with the session: `library_path()` compiles `fastdp_ops.c`
 with the system C compiler (`$CC`, else `cc`) into the cache directory, once per source,
-compiler and machine, and returns the library's path. Standard library only: importing this does
+compiler (path and version) and CPU (its feature flags), and returns the library's path. A fused
+export also carries its stock-op twin (`stock_graph_path`), which `OnnxPolicy` runs when the
+library cannot be built. Standard library only: importing this does
 not import torch.
 """
 
 from __future__ import annotations
 
+import functools
 import hashlib
 import os
 import platform
@@ -44,22 +47,64 @@ def uses_scan_op(model_path: str | Path) -> bool:
     return DOMAIN.encode() in Path(model_path).read_bytes()
 
 
+def stock_graph_path(path: str | Path) -> Path:
+    """The stock-op twin of a fused graph: `x.onnx` -> `x.stock.onnx` (`x.warm.stock.onnx`)."""
+    path = Path(path)
+    stem = path.name[: -len(".onnx")] if path.name.endswith(".onnx") else path.name
+    return path.with_name(f"{stem}.stock.onnx")
+
+
+def _cpu_features() -> str:
+    """What the CPU can run (`-march=native` resolves from it): the flags line of /proc/cpuinfo."""
+    try:
+        for line in Path("/proc/cpuinfo").read_text().splitlines():
+            if line.startswith(("flags", "Features")):  # x86 | arm
+                return line.split(":", 1)[1].strip()
+    except OSError:  # not Linux
+        pass
+    return f"{platform.machine()} {platform.processor()}"
+
+
+@functools.lru_cache(maxsize=8)
+def _compiler_identity(compiler_path: str) -> str:
+    """The compiler's path and its `--version` output (another gcc: another library)."""
+    try:
+        result = subprocess.run(
+            [compiler_path, "--version"], capture_output=True, text=True, timeout=30
+        )
+        return f"{compiler_path}\n{result.stdout}"
+    except (OSError, subprocess.SubprocessError):
+        return compiler_path
+
+
+def _short_hash(text: bytes) -> str:
+    return hashlib.sha256(text).hexdigest()[:16]
+
+
 def library_path(cache_dir: str | Path | None = None) -> Path:
-    """The compiled custom-op library (built now if this source, compiler and CPU have none)."""
+    """The compiled custom-op library (built now if this source, compiler and CPU have none).
+
+    The cached file is `libfastdp_ops-<A>-<B>.so`: A hashes the source, the flags, the CPU's
+    features and the compiler's name; B the compiler's path and `--version`. Without the
+    compiler (a robot that only runs), any library with the same A serves.
+    """
     compiler = os.environ.get("CC", "cc")
-    source = SOURCE.read_bytes()
-    key = hashlib.sha256(
-        source + " ".join((compiler, *CFLAGS, platform.machine(), platform.node())).encode()
-    ).hexdigest()[:16]
+    features = " ".join((compiler, *CFLAGS, platform.machine(), _cpu_features())).encode()
+    part_a = _short_hash(SOURCE.read_bytes() + b"\0" + features)
     directory = Path(cache_dir) if cache_dir is not None else fastdp_cache_dir("ops")
-    library = directory / f"libfastdp_scan-{key}.so"
-    if library.is_file():
-        return library
-    if shutil.which(compiler) is None:  # needed only to build: a cached library runs without one
+    compiler_path = shutil.which(compiler)
+    if compiler_path is None:  # needed only to build: a cached library runs without one
+        built = sorted(directory.glob(f"libfastdp_ops-{part_a}-*.so"))
+        if built:
+            return built[-1]
         raise FastDPError(
             f"the fused-scan graph needs a C compiler to build its onnxruntime op: '{compiler}' is "
             "not on PATH (install gcc or set CC, or export without --fused-scan)"
         )
+    part_b = _short_hash(_compiler_identity(compiler_path).encode())
+    library = directory / f"libfastdp_ops-{part_a}-{part_b}.so"
+    if library.is_file():
+        return library
     try:
         directory.mkdir(parents=True, exist_ok=True)
     except OSError:  # a read-only home on the robot: build into a fresh temporary directory
@@ -68,7 +113,7 @@ def library_path(cache_dir: str | Path | None = None) -> Path:
     with tempfile.TemporaryDirectory(dir=directory) as tmp:
         built = Path(tmp) / library.name
         result = subprocess.run(
-            [compiler, *CFLAGS, str(SOURCE), "-o", str(built)], capture_output=True, text=True
+            [compiler_path, *CFLAGS, str(SOURCE), "-o", str(built)], capture_output=True, text=True
         )
         if result.returncode != 0:
             first = (result.stderr.strip().splitlines() or ["no message"])[0]

@@ -19,10 +19,17 @@
  * log and silu are written out branch-free so that the compiler vectorizes the loops over D;
  * they agree with libm to a few float32 ulps.
  *
- * onnxruntime's C API is reached through its function table: we use only entries of its first
- * block (API version 1), which onnxruntime keeps frozen, by their position.
+ * onnxruntime's C API is reached through its function table by position (onnxruntime never moves
+ * an entry once a version ships; the positions are those of onnxruntime_c_api.cc's table). We ask
+ * for API version ORT_API (onnxruntime 1.20) and refuse an older runtime with a clear status; the
+ * ops are OrtCustomOp structs of that same version, every field of it filled, and use the V2
+ * kernel entry points, so that every failure (a malformed or hostile file: wrong rank or size of
+ * any input) comes back to onnxruntime as an error status naming the node, never as a crash, an
+ * out-of-bounds read or an unwritten output. Kernels hold no mutable state: the scratch memory
+ * is allocated per call, so one session may run from several threads at once.
  */
 #include <stddef.h>
+#include <stdio.h>
 #include <stdint.h>
 #include <stdlib.h>
 #include <string.h>
@@ -33,8 +40,11 @@
 
 typedef void OrtStatus; /* NULL means success */
 
-/* positions in onnxruntime's OrtApi function table (the frozen version-1 block) */
+#define ORT_API 20 /* the OrtApi and OrtCustomOp version we request and declare */
+
+/* positions in onnxruntime's OrtApi function table (entry index = position, frozen per version) */
 enum {
+    API_CREATE_STATUS = 0,
     API_CREATE_CUSTOM_OP_DOMAIN = 26,
     API_CUSTOM_OP_DOMAIN_ADD = 27,
     API_ADD_CUSTOM_OP_DOMAIN = 28,
@@ -42,10 +52,15 @@ enum {
     API_GET_DIMENSIONS_COUNT = 61,
     API_GET_DIMENSIONS = 62,
     API_GET_TENSOR_TYPE_AND_SHAPE = 65,
+    API_KERNEL_CONTEXT_GET_INPUT_COUNT = 88,
     API_KERNEL_CONTEXT_GET_INPUT = 90,
     API_KERNEL_CONTEXT_GET_OUTPUT = 91,
     API_RELEASE_TENSOR_TYPE_AND_SHAPE_INFO = 99,
+    API_KERNEL_INFO_GET_INPUT_COUNT = 230,     /* version 14 */
+    API_KERNEL_INFO_GET_NODE_NAME = 244,       /* version 15 */
+    API_KERNEL_INFO_GET_CONSTANT_INPUT = 249,  /* version 15 */
 };
+enum { ORT_FAIL = 1, ORT_INVALID_ARGUMENT = 2 }; /* OrtErrorCode */
 
 typedef void *const *OrtApiTable;
 
@@ -65,7 +80,6 @@ typedef struct OrtCustomOp {
     size_t (*GetOutputTypeCount)(const struct OrtCustomOp *op);
     void (*KernelCompute)(void *kernel, void *context);
     void (*KernelDestroy)(void *kernel);
-    /* fields of later struct versions: onnxruntime 1.32 reads some of them whatever the version */
     int (*GetInputCharacteristic)(const struct OrtCustomOp *op, size_t index);
     int (*GetOutputCharacteristic)(const struct OrtCustomOp *op, size_t index);
     int (*GetInputMemoryType)(const struct OrtCustomOp *op, size_t index);
@@ -73,7 +87,10 @@ typedef struct OrtCustomOp {
     int (*GetVariadicInputHomogeneity)(const struct OrtCustomOp *op);
     int (*GetVariadicOutputMinArity)(const struct OrtCustomOp *op);
     int (*GetVariadicOutputHomogeneity)(const struct OrtCustomOp *op);
-    void *CreateKernelV2, *KernelComputeV2, *InferOutputShapeFn; /* NULL: not provided */
+    OrtStatus *(*CreateKernelV2)(const struct OrtCustomOp *op, const void *api, const void *info,
+                                 void **kernel);
+    OrtStatus *(*KernelComputeV2)(void *kernel, void *context);
+    void *InferOutputShapeFn; /* NULL: onnxruntime infers nothing (the export writes the shapes) */
     int (*GetStartVersion)(const struct OrtCustomOp *op);
     int (*GetEndVersion)(const struct OrtCustomOp *op);
     size_t (*GetMayInplace)(int **input_index, int **output_index);
@@ -94,7 +111,13 @@ typedef OrtStatus *(*TypeAndShapeFn)(const void *, void **);
 typedef OrtStatus *(*GetInputFn)(const void *, size_t, const void **);
 typedef OrtStatus *(*GetOutputFn)(void *, size_t, const int64_t *, size_t, void **);
 typedef void (*ReleaseFn)(void *);
+typedef OrtStatus *(*CreateStatusFn)(int, const char *);
+typedef OrtStatus *(*ContextCountFn)(const void *, size_t *);
+typedef OrtStatus *(*InfoCountFn)(const void *, size_t *);
+typedef OrtStatus *(*ConstantInputFn)(const void *, size_t, int *, const void **);
+typedef OrtStatus *(*NodeNameFn)(const void *, char *, size_t *);
 
+/* written once by RegisterCustomOps, before any kernel exists; read-only after */
 static OrtApiTable ort;
 
 /* ---- math: branch-free float32 exp, log, softplus, silu --------------------------------------- */
@@ -125,20 +148,26 @@ static inline float scaled_exp(float k, float r) {
     return p * as_float(((int32_t)k + 127) << 23);
 }
 
-/* e^x with x clamped to [-87, 88]: k = round(x / ln2), r = x - k ln2 */
+/* e^x with x clamped to [-87, 88]: k = round(x / ln2), r = x - k ln2. The clamps are written so
+   that NaN lands inside the range (every comparison with NaN is false): k is then always a
+   finite integer and its int conversion defined; a NaN input gives NaN back. */
 static inline float exp_f(float x) {
-    x = x < -87.0f ? -87.0f : x;
-    x = x > 88.0f ? 88.0f : x;
-    float k = __builtin_floorf(x * 1.44269504f + 0.5f);
+    float c = x > -87.0f ? x : -87.0f;
+    c = c < 88.0f ? c : 88.0f;
+    float k = __builtin_floorf(c * 1.44269504f + 0.5f);
     /* ln2 in two parts, so that r keeps its precision for large k */
-    return scaled_exp(k, x - k * 0.693145751953125f - k * 1.428606765330187e-06f);
+    float e = scaled_exp(k, c - k * 0.693145751953125f - k * 1.428606765330187e-06f);
+    return x == x ? e : x;
 }
 
-/* 2^x for x <= 0 (the decays), clamped at -126: k = round(x), r = (x - k) ln2 */
+/* 2^x for x <= 0 (the decays), clamped to [-126, 127] as exp_f (NaN in, NaN out; a positive x,
+   which only a corrupt A2 gives, grows to inf and is refused by the caller) */
 static inline float exp2_neg_f(float x) {
-    x = x < -126.0f ? -126.0f : x;
-    float k = __builtin_floorf(x + 0.5f);
-    return scaled_exp(k, (x - k) * 0.693147181f);
+    float c = x > -126.0f ? x : -126.0f;
+    c = c < 127.0f ? c : 127.0f;
+    float k = __builtin_floorf(c + 0.5f);
+    float e = scaled_exp(k, (c - k) * 0.693147181f);
+    return x == x ? e : x;
 }
 
 /* log y for normal y >= 1: y = m 2^e with m in [sqrt(1/2), sqrt(2)), and
@@ -284,58 +313,181 @@ static inline void bias_layer_norm(int64_t C, const float *restrict x, const flo
 
 /* ---- onnxruntime glue ------------------------------------------------------------------------- */
 
-typedef struct Kernel {
-    float *scratch;
-    size_t capacity;
-} Kernel;
-
-static float *scratch(Kernel *kernel, size_t floats) {
-    if (floats > kernel->capacity) {
-        float *grown = (float *)realloc(kernel->scratch, floats * sizeof(float));
-        if (!grown) return NULL;
-        kernel->scratch = grown;
-        kernel->capacity = floats;
-    }
-    return kernel->scratch;
-}
-
-static int tensor_dims(const void *value, int64_t *dims, size_t max_dims) {
-    void *info = NULL;
-    size_t count = 0;
-    if (((TypeAndShapeFn)ort[API_GET_TENSOR_TYPE_AND_SHAPE])(value, &info)) return -1;
-    int ok = !((DimsCountFn)ort[API_GET_DIMENSIONS_COUNT])(info, &count) && count <= max_dims &&
-             !((DimsFn)ort[API_GET_DIMENSIONS])(info, dims, count);
-    ((ReleaseFn)ort[API_RELEASE_TENSOR_TYPE_AND_SHAPE_INFO])(info);
-    return ok ? (int)count : -1;
-}
-
 #define MAX_INPUTS 8
 #define MAX_DIMS 4
+#define MAX_SIZE ((int64_t)1 << 24) /* per dimension: keeps every product below 2^48 */
 
+struct FastdpOp;
+
+typedef struct Kernel {
+    const struct FastdpOp *op;
+    char node[128]; /* the node's name, for error messages */
+} Kernel;
+
+/* an op: the OrtCustomOp onnxruntime sees, then what its callbacks look up */
+typedef struct FastdpOp {
+    OrtCustomOp base; /* first: onnxruntime's op pointer is the FastdpOp's */
+    const char *name;
+    size_t n_inputs;
+    const char *const *input_names;
+    const int *input_ranks;
+    int (*check)(const int64_t dims[][MAX_DIMS], const int *rank, char *why, size_t size);
+} FastdpOp;
+
+/* the inputs of one call (rank -1: not known, at kernel creation for a non-constant input) */
 typedef struct Inputs {
     const float *data[MAX_INPUTS];
     int64_t dims[MAX_INPUTS][MAX_DIMS];
     int rank[MAX_INPUTS];
 } Inputs;
 
-static int read_inputs(void *context, size_t count, Inputs *in) {
-    for (size_t i = 0; i < count; ++i) {
-        const void *value = NULL;
-        void *ptr = NULL;
-        if (((GetInputFn)ort[API_KERNEL_CONTEXT_GET_INPUT])(context, i, &value)) return 0;
-        if (((MutableDataFn)ort[API_GET_TENSOR_MUTABLE_DATA])((void *)value, &ptr)) return 0;
-        in->data[i] = (const float *)ptr;
-        in->rank[i] = tensor_dims(value, in->dims[i], MAX_DIMS);
-        if (in->rank[i] < 0) return 0;
+static OrtStatus *fail(int code, const char *op, const char *node, const char *why) {
+    char message[512];
+    snprintf(message, sizeof message, "fastdp op %s (node '%s'): %s", op, node, why);
+    return ((CreateStatusFn)ort[API_CREATE_STATUS])(code, message);
+}
+
+static OrtStatus *tensor_dims(const void *value, int64_t *dims, int *rank) {
+    void *info = NULL;
+    size_t count = 0;
+    OrtStatus *status = ((TypeAndShapeFn)ort[API_GET_TENSOR_TYPE_AND_SHAPE])(value, &info);
+    if (status) return status;
+    status = ((DimsCountFn)ort[API_GET_DIMENSIONS_COUNT])(info, &count);
+    if (!status && count <= MAX_DIMS) status = ((DimsFn)ort[API_GET_DIMENSIONS])(info, dims, count);
+    ((ReleaseFn)ort[API_RELEASE_TENSOR_TYPE_AND_SHAPE_INFO])(info);
+    *rank = count <= MAX_DIMS ? (int)count : MAX_DIMS + 1; /* too many: refused by the check */
+    return status;
+}
+
+/* ranks and sizes: every input's rank as declared, every size within [0, MAX_SIZE] */
+static int check_ranks(const FastdpOp *op, const Inputs *in, char *why, size_t size) {
+    for (size_t i = 0; i < op->n_inputs; ++i) {
+        if (in->rank[i] < 0) continue;
+        if (in->rank[i] != op->input_ranks[i]) {
+            snprintf(why, size, "input %zu (%s) must have rank %d, got rank %d", i,
+                     op->input_names[i], op->input_ranks[i], in->rank[i]);
+            return 0;
+        }
+        for (int j = 0; j < in->rank[i]; ++j)
+            if (in->dims[i][j] < -1 || in->dims[i][j] > MAX_SIZE) {
+                snprintf(why, size, "input %zu (%s) has size %lld on axis %d", i,
+                         op->input_names[i], (long long)in->dims[i][j], j);
+                return 0;
+            }
     }
     return 1;
 }
 
-static float *output(void *context, const int64_t *dims, size_t rank) {
+/* one size that several inputs share: all known ones (>= 0) equal and at least `least` */
+typedef struct Agreed {
+    int64_t value;
+    const char *from;
+} Agreed;
+
+static int agree(Agreed *a, int64_t value, int64_t least, const char *what, const char *input,
+                 char *why, size_t size) {
+    if (value < 0) return 1; /* unknown at kernel creation */
+    if (value < least) {
+        snprintf(why, size, "%s of input %s is %lld, must be at least %lld", what, input,
+                 (long long)value, (long long)least);
+        return 0;
+    }
+    if (a->value >= 0 && a->value != value) {
+        snprintf(why, size, "%s of input %s is %lld but %lld in input %s", what, input,
+                 (long long)value, (long long)a->value, a->from);
+        return 0;
+    }
+    a->value = value, a->from = input;
+    return 1;
+}
+
+#define DIM(i, j) (rank[i] < 0 ? -1 : dims[i][j])
+
+static const char *const mamba_names[] = {"xz", "conv_w", "conv_b", "x_proj",
+                                          "dt_proj_t", "dt_bias", "A2", "D"};
+static const int mamba_ranks[] = {3, 2, 1, 2, 2, 1, 2, 1};
+
+static int mamba_check(const int64_t dims[][MAX_DIMS], const int *rank, char *why, size_t size) {
+    Agreed D = {-1, ""}, R = {-1, ""}, N = {-1, ""}, P = {-1, ""}, K = {-1, ""};
+    const int64_t xz_last = DIM(0, 2);
+    if (xz_last >= 0 && xz_last % 2) {
+        snprintf(why, size, "the last axis of input xz (u | z) must be even, got %lld",
+                 (long long)xz_last);
+        return 0;
+    }
+    int ok = agree(&D, xz_last < 0 ? -1 : xz_last / 2, 1, "D (half the last axis)", "xz", why, size);
+    static const int d_inputs[][2] = {{1, 1}, {2, 0}, {3, 1}, {4, 1}, {5, 0}, {6, 1}, {7, 0}};
+    for (int i = 0; ok && i < 7; ++i) {
+        const int input = d_inputs[i][0], axis = d_inputs[i][1];
+        ok = agree(&D, DIM(input, axis), 1, "D (channels)", mamba_names[input], why, size);
+    }
+    ok = ok && agree(&K, DIM(1, 0), 1, "the kernel size", "conv_w", why, size);
+    ok = ok && agree(&R, DIM(4, 0), 1, "the dt rank", "dt_proj_t", why, size);
+    ok = ok && agree(&N, DIM(6, 0), 1, "the state size", "A2", why, size);
+    ok = ok && agree(&P, DIM(3, 0), 3, "R + 2N (rows)", "x_proj", why, size);
+    if (ok && P.value >= 0 && R.value >= 0 && N.value >= 0 && P.value != R.value + 2 * N.value) {
+        snprintf(why, size, "input x_proj has %lld rows, expected dt rank %lld + 2 x state %lld",
+                 (long long)P.value, (long long)R.value, (long long)N.value);
+        ok = 0;
+    }
+    return ok;
+}
+
+static const char *const norm_names[] = {"x", "bias", "gamma", "beta", "eps"};
+static const int norm_ranks[] = {2, 1, 1, 1, 1};
+static const int norm_max_ranks[] = {3, 1, 1, 1, 1};
+
+static int norm_check(const int64_t dims[][MAX_DIMS], const int *rank, char *why, size_t size) {
+    Agreed C = {-1, ""}, one = {-1, ""};
+    int ok = rank[0] < 0 || agree(&C, dims[0][rank[0] - 1], 1, "C (channels)", "x", why, size);
+    for (int i = 1; ok && i < 4; ++i) ok = agree(&C, DIM(i, 0), 1, "C", norm_names[i], why, size);
+    if (ok && rank[0] == 3) ok = agree(&one, dims[0][1], 1, "the number of points", "x", why, size);
+    if (ok && DIM(4, 0) >= 0 && DIM(4, 0) != 1) {
+        snprintf(why, size, "input eps must hold 1 value, got %lld", (long long)DIM(4, 0));
+        ok = 0;
+    }
+    return ok;
+}
+
+/* the rank and size checks of `op` on `in`; NULL when they pass */
+static OrtStatus *check_inputs(const Kernel *kernel, const Inputs *in) {
+    char why[320];
+    if (check_ranks(kernel->op, in, why, sizeof why) &&
+        kernel->op->check((const int64_t(*)[MAX_DIMS])in->dims, in->rank, why, sizeof why))
+        return NULL;
+    return fail(ORT_INVALID_ARGUMENT, kernel->op->name, kernel->node, why);
+}
+
+static OrtStatus *read_inputs(const Kernel *kernel, void *context, Inputs *in) {
+    const FastdpOp *op = kernel->op;
+    size_t count = 0;
+    OrtStatus *status = ((ContextCountFn)ort[API_KERNEL_CONTEXT_GET_INPUT_COUNT])(context, &count);
+    if (status) return status;
+    if (count != op->n_inputs) return fail(ORT_INVALID_ARGUMENT, op->name, kernel->node, "wrong number of inputs");
+    for (size_t i = 0; i < count; ++i) {
+        const void *value = NULL;
+        void *ptr = NULL;
+        status = ((GetInputFn)ort[API_KERNEL_CONTEXT_GET_INPUT])(context, i, &value);
+        if (!status && !value) return fail(ORT_INVALID_ARGUMENT, op->name, kernel->node, "an input is missing");
+        if (!status) status = tensor_dims(value, in->dims[i], &in->rank[i]);
+        if (!status) status = ((MutableDataFn)ort[API_GET_TENSOR_MUTABLE_DATA])((void *)value, &ptr);
+        if (status) return status;
+        in->data[i] = (const float *)ptr;
+    }
+    return check_inputs(kernel, in);
+}
+
+static OrtStatus *output(const Kernel *kernel, void *context, const int64_t *dims, size_t rank,
+                         float **y) {
     void *value = NULL, *ptr = NULL;
-    if (((GetOutputFn)ort[API_KERNEL_CONTEXT_GET_OUTPUT])(context, 0, dims, rank, &value)) return NULL;
-    if (((MutableDataFn)ort[API_GET_TENSOR_MUTABLE_DATA])(value, &ptr)) return NULL;
-    return (float *)ptr;
+    OrtStatus *status = ((GetOutputFn)ort[API_KERNEL_CONTEXT_GET_OUTPUT])(context, 0, dims, rank, &value);
+    if (!status && value) status = ((MutableDataFn)ort[API_GET_TENSOR_MUTABLE_DATA])(value, &ptr);
+    int64_t elements = 1;
+    for (size_t i = 0; i < rank; ++i) elements *= dims[i];
+    if (!status && !ptr && elements > 0)
+        status = fail(ORT_FAIL, kernel->op->name, kernel->node, "no output buffer");
+    *y = (float *)ptr;
+    return status;
 }
 
 /* every op: subnormal floats (below 1.2e-38) as zero while it runs, since on x86 they make the
@@ -352,76 +504,119 @@ static float *output(void *context, const int64_t *dims, size_t rank) {
 #define FLUSHED(call) call
 #endif
 
-static void mamba_inner_compute(void *kernel_ptr, void *context) {
+static OrtStatus *mamba_inner_compute(void *kernel_ptr, void *context) {
+    const Kernel *kernel = (const Kernel *)kernel_ptr;
     Inputs in;
-    if (!read_inputs(context, 8, &in)) return;
+    OrtStatus *status = read_inputs(kernel, context, &in);
+    if (status) return status;
     const int64_t *xz = in.dims[0], *conv = in.dims[1], *proj = in.dims[3], *A = in.dims[6];
-    if (in.rank[0] != 3 || in.rank[1] != 2 || in.rank[3] != 2 || in.rank[6] != 2) return;
     Shape s = {xz[0], xz[1], xz[2] / 2, conv[0], A[0], proj[0] - 2 * A[0], proj[0]};
-    if (conv[1] != s.dim || proj[1] != s.dim || A[1] != s.dim || s.rank < 1) return;
-    float *work = scratch((Kernel *)kernel_ptr, scratch_floats(&s));
     int64_t out_dims[3] = {s.batch, s.length, s.dim};
-    float *y = output(context, out_dims, 3);
-    if (!work || !y) return;
+    float *y = NULL;
+    if ((status = output(kernel, context, out_dims, 3, &y))) return status;
+    if (s.batch * s.length == 0) return NULL;
+    float *work = (float *)malloc(scratch_floats(&s) * sizeof(float)); /* per call: thread-safe */
+    if (!work) return fail(ORT_FAIL, kernel->op->name, kernel->node, "out of memory");
     FLUSHED(mamba_inner(&s, in.data[0], in.data[1], in.data[2], in.data[3], in.data[4],
                         in.data[5], in.data[6], in.data[7], y, work));
+    free(work);
+    return NULL;
+}
+
+static OrtStatus *check_eps(const Kernel *kernel, float eps) {
+    if (eps >= 0.0f && eps < 1.0f) return NULL; /* false for NaN too */
+    return fail(ORT_INVALID_ARGUMENT, kernel->op->name, kernel->node, "eps must be in [0, 1)");
 }
 
 /* PointNormRelu: x (M, C), bias, gamma, beta (C), eps (1) -> relu(LayerNorm(x + bias)) (M, C) */
-static void point_norm_relu_compute(void *kernel_ptr, void *context) {
-    (void)kernel_ptr;
+static OrtStatus *point_norm_relu_compute(void *kernel_ptr, void *context) {
+    const Kernel *kernel = (const Kernel *)kernel_ptr;
     Inputs in;
-    if (!read_inputs(context, 5, &in) || in.rank[0] != 2) return;
+    OrtStatus *status = read_inputs(kernel, context, &in);
+    if (!status) status = check_eps(kernel, in.data[4][0]);
+    if (status) return status;
     const int64_t rows = in.dims[0][0], C = in.dims[0][1];
-    float *y = output(context, in.dims[0], 2);
-    if (!y) return;
+    float *y = NULL;
+    if ((status = output(kernel, context, in.dims[0], 2, &y))) return status;
     const float eps = in.data[4][0];
     for (int64_t r = 0; r < rows; ++r) {
         float *out = y + r * C;
         bias_layer_norm(C, in.data[0] + r * C, in.data[1], in.data[2], in.data[3], eps, out);
         for (int64_t c = 0; c < C; ++c) out[c] = out[c] > 0.0f ? out[c] : 0.0f;
     }
+    return NULL;
 }
 
 /* PointNormMaxRelu: x (F, P, C), bias, gamma, beta (C), eps (1)
    -> relu(max over the P points of LayerNorm(x + bias)) (F, C): DP3's last layer and pooling */
-static void point_norm_max_relu_compute(void *kernel_ptr, void *context) {
+static OrtStatus *point_norm_max_relu_compute(void *kernel_ptr, void *context) {
+    const Kernel *kernel = (const Kernel *)kernel_ptr;
     Inputs in;
-    if (!read_inputs(context, 5, &in) || in.rank[0] != 3) return;
+    OrtStatus *status = read_inputs(kernel, context, &in);
+    if (!status) status = check_eps(kernel, in.data[4][0]);
+    if (status) return status;
     const int64_t frames = in.dims[0][0], points = in.dims[0][1], C = in.dims[0][2];
     const int64_t out_dims[2] = {frames, C};
-    float *y = output(context, out_dims, 2), *row = scratch((Kernel *)kernel_ptr, (size_t)C);
-    if (!y || !row) return;
+    float *y = NULL;
+    if ((status = output(kernel, context, out_dims, 2, &y))) return status;
+    if (frames == 0) return NULL;
+    float *row = (float *)malloc((size_t)C * sizeof(float)); /* per call: thread-safe */
+    if (!row) return fail(ORT_FAIL, kernel->op->name, kernel->node, "out of memory");
     const float eps = in.data[4][0];
     for (int64_t f = 0; f < frames; ++f) {
         float *out = y + f * C;
         for (int64_t p = 0; p < points; ++p) {
             bias_layer_norm(C, in.data[0] + (f * points + p) * C, in.data[1], in.data[2],
                             in.data[3], eps, p == 0 ? out : row);
-            if (p > 0)
-                for (int64_t c = 0; c < C; ++c) out[c] = row[c] > out[c] ? row[c] : out[c];
+            if (p > 0) /* NaN wins the max, so that a NaN point is not hidden */
+                for (int64_t c = 0; c < C; ++c) out[c] = (row[c] > out[c] || row[c] != row[c]) ? row[c] : out[c];
         }
-        for (int64_t c = 0; c < C; ++c) out[c] = out[c] > 0.0f ? out[c] : 0.0f;
+        for (int64_t c = 0; c < C; ++c) out[c] = out[c] > 0.0f || out[c] != out[c] ? out[c] : 0.0f;
     }
+    free(row);
+    return NULL;
 }
 
-static void *create_kernel(const OrtCustomOp *op, const void *api, const void *info) {
-    (void)op, (void)api, (void)info;
-    return calloc(1, sizeof(Kernel));
+/* at session creation: the node's name, and the checks on the inputs that are constants (the
+   weights), so that a malformed file is refused when it is loaded */
+static OrtStatus *create_kernel(const OrtCustomOp *base, const void *api, const void *info,
+                                void **out) {
+    (void)api;
+    const FastdpOp *op = (const FastdpOp *)base;
+    Kernel *kernel = (Kernel *)calloc(1, sizeof(Kernel));
+    if (!kernel) return fail(ORT_FAIL, op->name, "?", "out of memory");
+    kernel->op = op;
+    size_t length = 0;
+    OrtStatus *status = ((NodeNameFn)ort[API_KERNEL_INFO_GET_NODE_NAME])(info, NULL, &length);
+    if (!status && length <= sizeof kernel->node)
+        status = ((NodeNameFn)ort[API_KERNEL_INFO_GET_NODE_NAME])(info, kernel->node, &length);
+    else if (!status)
+        snprintf(kernel->node, sizeof kernel->node, "(a long name)");
+    size_t count = 0;
+    if (!status) status = ((InfoCountFn)ort[API_KERNEL_INFO_GET_INPUT_COUNT])(info, &count);
+    if (!status && count != op->n_inputs) {
+        char why[96];
+        snprintf(why, sizeof why, "%zu inputs, expected %zu", count, op->n_inputs);
+        status = fail(ORT_INVALID_ARGUMENT, op->name, kernel->node, why);
+    }
+    Inputs in;
+    for (size_t i = 0; !status && i < count; ++i) {
+        int constant = 0;
+        const void *value = NULL;
+        in.rank[i] = -1;
+        status = ((ConstantInputFn)ort[API_KERNEL_INFO_GET_CONSTANT_INPUT])(info, i, &constant, &value);
+        if (!status && constant && value) status = tensor_dims(value, in.dims[i], &in.rank[i]);
+    }
+    if (!status) status = check_inputs(kernel, &in);
+    if (status) {
+        free(kernel);
+        return status;
+    }
+    *out = kernel;
+    return NULL;
 }
 
-static void kernel_destroy(void *kernel_ptr) {
-    Kernel *kernel = (Kernel *)kernel_ptr;
-    if (kernel) free(kernel->scratch);
-    free(kernel);
-}
-
-/* an op: the OrtCustomOp onnxruntime sees, then what its callbacks look up */
-typedef struct FastdpOp {
-    OrtCustomOp base; /* first: onnxruntime's op pointer is the FastdpOp's */
-    const char *name;
-    size_t n_inputs;
-} FastdpOp;
+static void kernel_destroy(void *kernel_ptr) { free(kernel_ptr); }
 
 static const char *op_name(const OrtCustomOp *op) { return ((const FastdpOp *)op)->name; }
 static size_t n_inputs(const OrtCustomOp *op) { return ((const FastdpOp *)op)->n_inputs; }
@@ -434,22 +629,33 @@ static int last_version(const OrtCustomOp *op) { (void)op; return 0x7fffffff; }
 static size_t no_pairs(int **in, int **out) { *in = NULL, *out = NULL; return 0; }
 static void release_pairs(int *in, int *out) { (void)in, (void)out; }
 
-#define FASTDP_OP(op_name_, inputs_, compute_)                                                     \
-    {{1, create_kernel, op_name, op_provider, float_type, n_inputs, float_type, n_outputs,         \
-      compute_, kernel_destroy, zero, zero, zero, one, one, one, one, NULL, NULL, NULL, one,       \
+/* version ORT_API with every field: V1 CreateKernel / KernelCompute NULL, the V2 ones (status) */
+#define FASTDP_OP(op_name_, inputs_, compute_, names_, ranks_, check_)                             \
+    {{ORT_API, NULL, op_name, op_provider, float_type, n_inputs, float_type, n_outputs, NULL,      \
+      kernel_destroy, zero, zero, zero, one, one, one, one, create_kernel, compute_, NULL, one,    \
       last_version, no_pairs, release_pairs, no_pairs, release_pairs},                             \
-     op_name_, inputs_}
+     op_name_, inputs_, names_, ranks_, check_}
 
 static const FastdpOp ops[] = {
-    FASTDP_OP("MambaInner", 8, mamba_inner_compute),
-    FASTDP_OP("PointNormRelu", 5, point_norm_relu_compute),
-    FASTDP_OP("PointNormMaxRelu", 5, point_norm_max_relu_compute),
+    FASTDP_OP("MambaInner", 8, mamba_inner_compute, mamba_names, mamba_ranks, mamba_check),
+    FASTDP_OP("PointNormRelu", 5, point_norm_relu_compute, norm_names, norm_ranks, norm_check),
+    FASTDP_OP("PointNormMaxRelu", 5, point_norm_max_relu_compute, norm_names, norm_max_ranks,
+              norm_check),
 };
 
 /* the entry point onnxruntime calls from SessionOptions.register_custom_ops_library */
 __attribute__((visibility("default"))) OrtStatus *RegisterCustomOps(void *options,
                                                                      const OrtApiBase *base) {
-    ort = base->GetApi(1);
+    OrtApiTable api = base->GetApi(ORT_API);
+    if (!api) { /* an older runtime: version 1 is always there, to say so */
+        char message[256];
+        snprintf(message, sizeof message,
+                 "fastdp's custom ops need onnxruntime 1.%d or newer (C API version %d); this "
+                 "is onnxruntime %s", ORT_API, ORT_API, base->GetVersionString());
+        OrtApiTable v1 = base->GetApi(1);
+        return v1 ? ((CreateStatusFn)v1[API_CREATE_STATUS])(ORT_FAIL, message) : NULL;
+    }
+    ort = api; /* the same table for every registration */
     void *domain = NULL;
     OrtStatus *status = ((CreateDomainFn)ort[API_CREATE_CUSTOM_OP_DOMAIN])("ai.fastdp", &domain);
     for (size_t i = 0; !status && i < sizeof ops / sizeof ops[0]; ++i)
