@@ -2,7 +2,7 @@
 
 config, encoder, scan (the selective scan), mamba, unet, scheduler (DDIM), policy (FastDPPolicy,
 TorchChunkPolicy), checkpoint (the files; policy.py builds from them), cost (parameters, MACs).
-May import fastdp.data.
+May import fastdp.data and fastdp.deploy (the warm-start prior names; numpy only).
 """
 
 from fastdp.policy.checkpoint import read_run_config, resolve_checkpoint
