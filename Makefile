@@ -10,7 +10,8 @@ $(BIN)/fastdp: pyproject.toml
 	$(BIN)/pip install -q --upgrade pip
 	# CPU torch first (on this machine it is a local file); the range in pyproject then adds nothing.
 	$(BIN)/pip install -q torch==2.13.0
-	$(BIN)/pip install -q -e '.[dev,adroit]'
+	# viz and tracking: their tests run in CI (about 35 s and 300 MB of wheels more to install)
+	$(BIN)/pip install -q -e '.[dev,adroit,viz,tracking]'
 	touch $(BIN)/fastdp
 
 install: $(BIN)/fastdp

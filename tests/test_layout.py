@@ -22,6 +22,7 @@ ALLOWED = {
     "rollout": {"envs", "deploy"},
     "training": {"envs", "data", "policy", "rollout"},
     "export": {"data", "policy", "deploy"},
+    "viz": {"data", "rollout"},  # Rerun recordings of datasets and rollouts
 }
 SHARED = {"errors", "geometry", "progress"}
 MAX_FILE_LINES = 450

@@ -142,6 +142,32 @@ def show(
     Console().print(f"wrote [bold]{written}[/]")
 
 
+@data_app.command("view")
+def view(
+    path: Path = typer.Argument(..., help="Dataset directory (a .zarr replay buffer)."),
+    episode: list[int] = typer.Option(
+        None, "--episode", "-e", help="Episode to record (repeat it; default the first 3)."
+    ),
+    out: Path = typer.Option(None, "--out", "-o", help="Write a Rerun recording (FILE.rrd)."),
+    spawn: bool = typer.Option(False, "--spawn", help="Open the Rerun viewer (needs a display)."),
+    web: bool = typer.Option(False, "--web", help="Serve the Rerun web viewer until Ctrl-C."),
+) -> None:
+    """Record episodes (point clouds, robot state, actions, provenance) for the Rerun viewer."""
+    from fastdp.viz.dataset import record_dataset  # rerun only when recording
+    from fastdp.viz.recording import check_sink, close_recording, import_rerun, open_recording
+
+    check_sink(out, spawn, web)
+    import_rerun()  # the missing extra is named before anything is read
+    buffer = ReplayBuffer.open(path)
+    rec = open_recording(f"data view {buffer.path.name}", out=out, spawn=spawn, web=web)
+    logged = record_dataset(rec, buffer, episode)
+    console = Console()
+    where = f"wrote [bold]{out}[/]" if out is not None else "sent"
+    episodes = ", ".join(map(str, logged["episodes"]))
+    console.print(f"{where}: episodes {episodes} ({logged['steps']} steps)")
+    close_recording(rec, web, console)
+
+
 def register(app: typer.Typer) -> None:
     """Add the `data` command group to the root app."""
     app.add_typer(data_app, name="data")

@@ -61,6 +61,34 @@ def _load_onnx_policy(path: Path, threads: int, warmup, warmup_steps, prior):
     return policy, metadata, metadata.get("task")
 
 
+def _rollout_recorder(rerun: Path | None, picked, task: str, policy, seed: int, episodes: int):
+    """The runner's on_chunk callback that keeps the episodes to record (None: no --rerun)."""
+    if rerun is None:
+        if picked:
+            raise FastDPError("--rerun-episode needs --rerun FILE.rrd")
+        return None
+    from fastdp.viz.recording import check_sink, import_rerun
+    from fastdp.viz.rollout import RolloutRecorder
+
+    check_sink(rerun, False, False)
+    import_rerun()  # the missing extra is named before the episodes are played
+    wrong = [k for k in picked or () if not 0 <= k < episodes]
+    if wrong:
+        raise FastDPError(f"--rerun-episode {wrong[0]} is not one of the {episodes} episodes")
+    return RolloutRecorder(task, picked or range(min(3, episodes)), policy, seed=seed)
+
+
+def _write_recording(recorder, path: Path, console: Console) -> None:
+    from fastdp.viz.recording import close_recording, open_recording
+
+    rec = open_recording(f"eval {recorder.task_id}", out=path)
+    logged = recorder.write(rec)
+    close_recording(rec, web=False)
+    episodes = ", ".join(map(str, logged["episodes"]))
+    chunks = logged["chunks"]
+    console.print(f"rerun recording: [bold]{path}[/] (episodes {episodes}, {chunks} chunks)")
+
+
 def _print_summary(console: Console, results: dict, out: Path) -> None:
     lat = results["latency_ms"]
     table = Table(title=f"fastdp eval: {results['task']}", show_header=False)
@@ -94,80 +122,90 @@ def _print_summary(console: Console, results: dict, out: Path) -> None:
     console.print(table)
 
 
-def register(app: typer.Typer) -> None:
-    @app.command("eval")
-    def eval_command(
-        path: str = typer.Argument(
-            None, help="Run directory (uses checkpoints/final, else latest) or a checkpoint dir."
-        ),
-        env: str = typer.Option(
-            None, "--env", help="Task id, e.g. metaworld/assembly (default: the trained task)."
-        ),
-        episodes: int = typer.Option(20, "--episodes", help="Number of episodes."),
-        seed: int = typer.Option(0, "--seed", help="Episode j uses env seed SEED+j."),
-        steps: int = typer.Option(
-            None, "--steps", help="Max env steps per episode (default: the task's)."
-        ),
-        warmup: bool = typer.Option(
-            None,
-            "--warmup/--no-warmup",
-            help="Warm-start chunks from a prior (default: as the policy was trained).",
-        ),
-        warmup_steps: int = typer.Option(
-            None, "--warmup-steps", help="Denoising steps of a warm-started chunk."
-        ),
-        prior: str = typer.Option(
-            None, "--prior", help="Warm-start prior: history (executed actions) or plan."
-        ),
-        workers: int = typer.Option(1, "--workers", help="Parallel env processes."),
-        videos: int = typer.Option(0, "--videos", help="Write MP4s of the first K episodes."),
-        out: Path = typer.Option(
-            None, "--out", help="Output directory (default: RUN/eval, or next to the ONNX file)."
-        ),
-        device: str = typer.Option("cpu", "--device", help="Torch device: cpu, cuda, cuda:1."),
-        threads: int = typer.Option(
-            1,
-            "--threads",
-            help="Torch CPU threads (1: fastest for batch-1 chunks, leaves cores to the envs).",
-        ),
-        onnx: Path = typer.Option(
-            None, "--onnx", help="Evaluate an exported ONNX policy (fastdp export) instead."
-        ),
-    ) -> None:
-        """Run the policy closed loop: success rate (95% Wilson CI), latency, videos."""
-        from fastdp.deploy.prior import WARMUP_PRIORS
-        from fastdp.rollout.evaluate import check_env_fits, evaluate
+def eval_command(
+    path: str = typer.Argument(
+        None, help="Run directory (uses checkpoints/final, else latest) or a checkpoint dir."
+    ),
+    env: str = typer.Option(
+        None, "--env", help="Task id, e.g. metaworld/assembly (default: the trained task)."
+    ),
+    episodes: int = typer.Option(20, "--episodes", help="Number of episodes."),
+    seed: int = typer.Option(0, "--seed", help="Episode j uses env seed SEED+j."),
+    steps: int = typer.Option(
+        None, "--steps", help="Max env steps per episode (default: the task's)."
+    ),
+    warmup: bool = typer.Option(
+        None,
+        "--warmup/--no-warmup",
+        help="Warm-start chunks from a prior (default: as the policy was trained).",
+    ),
+    warmup_steps: int = typer.Option(
+        None, "--warmup-steps", help="Denoising steps of a warm-started chunk."
+    ),
+    prior: str = typer.Option(
+        None, "--prior", help="Warm-start prior: history (executed actions) or plan."
+    ),
+    workers: int = typer.Option(1, "--workers", help="Parallel env processes."),
+    videos: int = typer.Option(0, "--videos", help="Write MP4s of the first K episodes."),
+    out: Path = typer.Option(
+        None, "--out", help="Output directory (default: RUN/eval, or next to the ONNX file)."
+    ),
+    device: str = typer.Option("cpu", "--device", help="Torch device: cpu, cuda, cuda:1."),
+    threads: int = typer.Option(
+        1,
+        "--threads",
+        help="Torch CPU threads (1: fastest for batch-1 chunks, leaves cores to the envs).",
+    ),
+    onnx: Path = typer.Option(
+        None, "--onnx", help="Evaluate an exported ONNX policy (fastdp export) instead."
+    ),
+    rerun: Path = typer.Option(
+        None, "--rerun", help="Write a Rerun recording of the rollouts (FILE.rrd)."
+    ),
+    rerun_episode: list[int] = typer.Option(
+        None, "--rerun-episode", help="Episode to record (repeat it; default the first 3)."
+    ),
+) -> None:
+    """Run the policy closed loop: success rate (95% Wilson CI), latency, videos."""
+    from fastdp.deploy.prior import WARMUP_PRIORS
+    from fastdp.rollout.evaluate import check_env_fits, evaluate
 
-        if prior is not None and prior not in WARMUP_PRIORS:
-            raise FastDPError(f"--prior must be one of {', '.join(WARMUP_PRIORS)}, not {prior!r}")
-        if onnx is not None:
-            policy, shapes, trained_task = _load_onnx_policy(
-                onnx, threads, warmup, warmup_steps, prior
-            )
-            default_out = onnx.with_name(onnx.stem + "_eval")
-        elif path is not None:
-            policy, shapes, trained_task = _load_torch_policy(
-                path, device, threads, warmup, warmup_steps, prior
-            )
-            default_out = Path(path) / "eval"
-        else:
-            raise FastDPError("give a run or checkpoint directory, or --onnx FILE")
-        task = env or trained_task
-        if not task:
-            raise FastDPError("the policy does not record its task; pass --env TASK")
-        env_kwargs = check_env_fits(shapes, task)
-        if shapes.get("camera") and task == trained_task:  # another task: its default camera
-            env_kwargs["camera"] = shapes["camera"]
-        out_dir = out if out is not None else default_out
-        results = evaluate(
-            policy,
-            task,
-            episodes=episodes,
-            seed=seed,
-            workers=workers,
-            videos=videos,
-            out_dir=out_dir,
-            env_kwargs=env_kwargs,
-            max_episode_steps=steps,
+    if prior is not None and prior not in WARMUP_PRIORS:
+        raise FastDPError(f"--prior must be one of {', '.join(WARMUP_PRIORS)}, not {prior!r}")
+    if onnx is not None:
+        policy, shapes, trained_task = _load_onnx_policy(onnx, threads, warmup, warmup_steps, prior)
+        default_out = onnx.with_name(onnx.stem + "_eval")
+    elif path is not None:
+        policy, shapes, trained_task = _load_torch_policy(
+            path, device, threads, warmup, warmup_steps, prior
         )
-        _print_summary(Console(), results, out_dir)
+        default_out = Path(path) / "eval"
+    else:
+        raise FastDPError("give a run or checkpoint directory, or --onnx FILE")
+    task = env or trained_task
+    if not task:
+        raise FastDPError("the policy does not record its task; pass --env TASK")
+    env_kwargs = check_env_fits(shapes, task)
+    if shapes.get("camera") and task == trained_task:  # another task: its default camera
+        env_kwargs["camera"] = shapes["camera"]
+    out_dir = out if out is not None else default_out
+    recorder = _rollout_recorder(rerun, rerun_episode, task, policy, seed, episodes)
+    results = evaluate(
+        policy,
+        task,
+        episodes=episodes,
+        seed=seed,
+        workers=workers,
+        videos=videos,
+        out_dir=out_dir,
+        env_kwargs=env_kwargs,
+        max_episode_steps=steps,
+        on_chunk=recorder,
+    )
+    _print_summary(Console(), results, out_dir)
+    if recorder is not None:
+        _write_recording(recorder, rerun, Console())
+
+
+def register(app: typer.Typer) -> None:
+    app.command("eval")(eval_command)

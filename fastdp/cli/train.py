@@ -122,16 +122,21 @@ def train_command(
         "--condition-on-prior/--no-condition-on-prior",
         help="FiLM also sees an embedding of the prior chunk. (default: off)",
     ),
+    logger: str = typer.Option(
+        None, help="Also log to tensorboard (RUN/tensorboard) or wandb (offline). (default: none)"
+    ),
     overwrite: bool = typer.Option(False, "--overwrite", help="Replace an existing RUN."),
     progress: bool = typer.Option(True, "--progress/--no-progress", help="Show a live bar."),
 ) -> None:
     """Train a policy on DATASET into RUN (checkpoints, metrics.jsonl, loss/success plots)."""
     from fastdp.policy.config import BACKBONES
     from fastdp.training import train
+    from fastdp.training.loggers import LOGGERS
 
     _choice(backbone, BACKBONES, "--backbone")
     _choice(unet_preset, UNET_PRESETS, "--unet-preset")
     _choice(device, DEVICES, "--device")
+    _choice(logger, LOGGERS, "--logger")
     if resume and overwrite:
         raise FastDPError("--resume and --overwrite contradict each other; pick one")
     if resume and config is not None:
@@ -166,6 +171,7 @@ def train_command(
             "max_minutes": max_minutes,
             "threads": threads,
             "val_ratio": val_ratio,
+            "logger": logger,
         },
     )
     console = Console()

@@ -7,6 +7,7 @@ from dataclasses import dataclass
 
 from fastdp.errors import FastDPError
 from fastdp.policy.config import config_from_dict
+from fastdp.training.loggers import LOGGERS
 
 # TrainConfig fields a resumed run must keep (they define the optimisation it continues).
 RESUME_LOCKED = ("batch_size", "lr", "betas", "weight_decay", "lr_warmup_steps", "ema_power")
@@ -36,6 +37,7 @@ class TrainConfig:
     max_minutes: float | None = None  # stop after the epoch in which this budget runs out
     device: str = "auto"  # auto | cpu | cuda | cuda:N
     threads: int | None = None  # torch.set_num_threads while training; None: torch's default
+    logger: str = "none"  # none | tensorboard | wandb (fastdp.training.loggers); absent in old runs
 
     def __post_init__(self) -> None:
         for name in ("epochs", "batch_size", "checkpoint_every", "eval_episodes", "eval_workers"):
@@ -43,6 +45,8 @@ class TrainConfig:
                 raise FastDPError(f"{name} must be at least 1, got {getattr(self, name)}")
         if self.eval_every < 0 or self.lr_warmup_steps < 0 or self.lr <= 0:
             raise FastDPError("eval_every and lr_warmup_steps must be >= 0 and lr > 0")
+        if self.logger not in LOGGERS:
+            raise FastDPError(f"logger must be one of {', '.join(LOGGERS)}, not {self.logger!r}")
         if self.max_minutes is not None and self.max_minutes <= 0:
             raise FastDPError(f"max_minutes must be positive, got {self.max_minutes}")
 

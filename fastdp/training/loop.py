@@ -8,6 +8,7 @@ evaluates and writes files. See docs/training.md.
 
 from __future__ import annotations
 
+import contextlib
 import math
 import time
 from dataclasses import dataclass, field
@@ -20,7 +21,7 @@ from rich.console import Console
 import fastdp
 from fastdp.errors import FastDPError
 from fastdp.policy.config import PolicyConfig
-from fastdp.training import ddp, display, evaluation, plots, rng, setup
+from fastdp.training import ddp, display, evaluation, loggers, plots, rng, setup
 from fastdp.training.config import TrainConfig
 from fastdp.training.ema import EMA
 from fastdp.training.run_io import RunDir
@@ -119,6 +120,7 @@ def train(
         task, env_kwargs = setup.eval_setup(config, train_set, policy_config)
         origin = {"task": task, "dataset": str(dataset.resolve())}
         origin["camera"] = train_set.attrs.get("camera")  # eval renders as the data was
+        logger = loggers.make_logger(config.logger if ranks.is_main else "none", run.path)
         ddp.barrier(ranks.world)  # every rank has checked before rank 0 changes anything
         if ranks.is_main:
             run.start(_run_config(policy_config, config, origin), overwrite and not resume)
@@ -143,12 +145,11 @@ def train(
         meta = {"train": config.to_dict(), **origin}  # what each checkpoint's config.json adds
         counters.session_start, stop_reason, record = time.perf_counter(), None, {}
         if counters.epoch >= config.epochs and ranks.is_main:
-            console.print(
-                f"{run.path} has trained all {config.epochs} epochs; raise --epochs to go on"
-            )
+            console.print(f"{run.path} has trained all {config.epochs} epochs; "
+                          "raise --epochs to go on")  # fmt: skip
         bar = display.TrainProgress(progress and ranks.is_main, console if ranks.is_main else None,
                                     counters.epoch, config.epochs, opt.steps_per_epoch)  # fmt: skip
-        with bar:
+        with bar, contextlib.closing(logger):
             for epoch in range(counters.epoch, config.epochs):
                 order = epoch_shard(len(train_set), config.seed, epoch, ranks.rank, ranks.world,
                                     config.batch_size)  # fmt: skip
@@ -159,8 +160,7 @@ def train(
                 checkpoint_due = last or done % config.checkpoint_every == 0
                 if ranks.is_main and val_set is not None and len(val_set) and checkpoint_due:
                     record["val_loss"] = evaluation.validation_loss(
-                        opt.ema.model, val_set, config.batch_size, device
-                    )
+                        opt.ema.model, val_set, config.batch_size, device)  # fmt: skip
                 evaluate_now = config.eval_every > 0 and (last or done % config.eval_every == 0)
                 if ranks.is_main and evaluate_now:
                     result = evaluation.rollouts(opt.ema.model, task, config, env_kwargs, device)
@@ -169,6 +169,7 @@ def train(
                     bar.print(display.describe_evaluation(done, result, task))
                 if ranks.is_main:
                     run.append_metrics(record)
+                    logger.log_epoch(record, result if evaluate_now else None)
                 if checkpoint_due:
                     _save_checkpoint(run, opt, counters, meta, ranks, final=last)
                     if ranks.is_main:
