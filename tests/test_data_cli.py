@@ -117,3 +117,17 @@ def test_show_bad_episode_and_missing_key(tmp_path, monkeypatch, capsys):
                             tmp_path / "x.png")  # fmt: skip
     assert code == 2 and "has no data/point_cloud" in err
     assert not (tmp_path / "x.png").exists()
+
+
+def test_error_line_keeps_square_brackets(monkeypatch, capsys):
+    """An install hint such as `fastdp[viz]` is printed as written, not eaten as rich markup."""
+    from fastdp.errors import FastDPError
+
+    def fail():
+        raise FastDPError("needs the viz extra: pip install 'fastdp[viz]'")
+
+    monkeypatch.setattr(cli_main, "app", fail)
+    with pytest.raises(SystemExit) as info:
+        cli_main.main()
+    assert info.value.code == 2
+    assert "pip install 'fastdp[viz]'" in capsys.readouterr().err

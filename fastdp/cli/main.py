@@ -7,6 +7,7 @@ import sys
 
 import typer
 from rich.console import Console
+from rich.markup import escape
 
 from fastdp import __version__
 from fastdp.errors import FastDPError
@@ -47,7 +48,11 @@ def main() -> None:
     try:
         app()
     except FastDPError as exc:
-        Console(stderr=True).print(f"[bold red]error:[/] {exc}", highlight=False, soft_wrap=True)
+        # escape: a message such as "pip install 'fastdp[viz]'" is not rich markup
+        message = escape(str(exc))
+        Console(stderr=True).print(
+            f"[bold red]error:[/] {message}", highlight=False, soft_wrap=True
+        )
         sys.exit(2)
     except KeyboardInterrupt:
         Console(stderr=True).print("[yellow]interrupted[/]")
