@@ -250,3 +250,61 @@ def test_depth_to_cloud_reads_uint16_depth_and_needs_a_crop_for_old_exports():
         DepthToCloud.from_metadata({"num_points": "16"}, k)
     meta = {"num_points": "8", "cloud_crop_low": "-1,-1,0", "cloud_crop_high": "1,1,2"}
     assert DepthToCloud.from_metadata(meta, k)(depth, np.eye(4)).shape == (8, 3)
+
+
+# ------------------------------------------------- the CLI export's cloud, the robot loop example
+
+
+@pytest.fixture(scope="module")
+def cli_export(tmp_path_factory):
+    """`fastdp export` of a tiny Meta-World run (config.json names the task and its camera)."""
+    from typer.testing import CliRunner
+
+    from fastdp.cli.main import app
+
+    tmp = tmp_path_factory.mktemp("cli")
+    extra = {"task": "metaworld/reach", "camera": "corner2"}
+    make_policy("mamba").save_pretrained(tmp / "run" / "checkpoints" / "final", extra_config=extra)
+    out = tmp / "reach.onnx"
+    args = ["export", str(tmp / "run"), "--out", str(out), "--no-verify", "--steps", "2"]
+    result = CliRunner().invoke(app, [*args, "--warmup-steps", "2"])
+    assert result.exit_code == 0, result.output
+    return out
+
+
+def test_cli_export_writes_the_task_cloud_settings_that_depth_to_cloud_reads(cli_export):
+    from fastdp.deploy import read_metadata
+    from fastdp.deploy.camera import DepthToCloud
+    from fastdp.envs.metaworld import CROP_HIGH, CROP_LOW
+    from fastdp.geometry import Intrinsics
+
+    meta = read_metadata(cli_export)
+    assert meta["cloud_crop_low"] == ",".join(map(str, CROP_LOW))
+    assert meta["cloud_crop_high"] == ",".join(map(str, CROP_HIGH))
+    assert (meta["cloud_sampler"], meta["cloud_camera"]) == ("fps", "corner2")
+    assert (meta["cloud_convention"], meta["cloud_render_size"]) == ("opengl", "128")
+    assert read_metadata(warm_graph_path(cli_export))["cloud_crop_low"] == meta["cloud_crop_low"]
+    to_cloud = DepthToCloud.from_metadata(meta, Intrinsics.from_fovy(45.0, 16, 16))
+    np.testing.assert_array_equal(to_cloud.crop[0], np.array(CROP_LOW, np.float32))
+    assert (to_cloud.num_points, to_cloud.sampler) == (int(meta["num_points"]), "fps")
+    # a table 1 m in front of an OpenCV camera at z = 1.5 looking down: all points in the box
+    cloud = to_cloud(
+        np.full((16, 16), 1000, np.uint16), (np.array([0, 0.6, 1.5]), np.diag([1, -1, -1]))
+    )
+    assert cloud.shape == (int(meta["num_points"]), 3) and np.allclose(cloud[:, 2], 0.5)
+    with pytest.raises(FastDPError, match="6-channel points"):
+        DepthToCloud.from_metadata({**meta, "point_dim": "6"}, Intrinsics.from_fovy(45.0, 16, 16))
+
+
+def test_robot_loop_example_runs_a_cli_export_without_importing_torch(cli_export, tmp_path):
+    """docs/examples/robot_loop.py: MuJoCo depth -> DepthToCloud -> OnnxPolicy.act -> the arm."""
+    import os
+    from pathlib import Path
+
+    script = Path(__file__).parents[1] / "docs" / "examples" / "robot_loop.py"
+    env = {**os.environ, "XDG_CACHE_HOME": str(tmp_path)}  # the ORT cache off the user's home
+    args = [sys.executable, str(script), str(cli_export), "--steps", "6", "--check"]
+    result = subprocess.run(args, capture_output=True, text=True, env=env, timeout=120)
+    assert result.returncode == 0, result.stderr
+    assert "ran 6 steps, 2 chunks" in result.stdout  # T_a = 4: replanned at steps 0 and 4
+    assert "torch modules: []" in result.stdout

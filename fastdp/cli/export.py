@@ -48,6 +48,7 @@ def export_command(
     from fastdp.export import export_run
 
     console = Console()
+    cloud = _task_cloud(run)
     with console.status("exporting (trace, check, optimize)..."):
         result = export_run(
             run,
@@ -58,6 +59,7 @@ def export_command(
             opset=opset,
             verify=verify,
             fused_scan=fused_scan,
+            cloud=cloud,
         )
     meta = result.metadata
     table = Table(title=f"fastdp export: {meta['backbone']} policy", show_header=False)
@@ -70,12 +72,32 @@ def export_command(
         "horizons",
         f"T_o={meta['n_obs_steps']}  T_p={meta['horizon']}  T_a={meta['n_action_steps']}",
     )
+    if cloud:
+        box = f"{meta['cloud_crop_low']} .. {meta['cloud_crop_high']}"
+        table.add_row(
+            "cloud", f"{meta['num_points']} points by {meta['cloud_sampler']}, crop {box}"
+        )
     for graph in result.graphs:
         detail = f"{graph.steps} DDIM steps, {graph.nodes} nodes ({graph.optimized_nodes} in ORT)"
         if graph.max_abs_diff is not None:
             detail += f", max |ONNX - PyTorch| = {graph.max_abs_diff:.1e}"
         table.add_row(f"{graph.kind} graph", f"{graph.path}  ({detail})")
     console.print(table)
+
+
+def _task_cloud(run: str) -> dict | None:
+    """The run's task's point-cloud settings (crop box, sampler, camera) for the export's
+    metadata, or None when the run names no task fastdp knows (the export still works; a robot
+    then passes the crop box to DepthToCloud itself)."""
+    from fastdp.envs.make import cloud_settings
+    from fastdp.errors import FastDPError
+    from fastdp.policy import read_run_config
+
+    config = read_run_config(run)
+    try:
+        return cloud_settings(config.get("task") or "", config.get("camera"))
+    except FastDPError:  # an unknown task
+        return None
 
 
 def register(app: typer.Typer) -> None:

@@ -3,7 +3,10 @@ cloud the exported policy was trained on, with numpy and fpsample only (no torch
 
 The geometry is `fastdp.geometry`'s, the same code as the simulation wrapper's. The crop box,
 point count and sampler come from the export's metadata (`cloud_crop_low`, `cloud_crop_high`,
-`cloud_sampler`, `num_points`); an export without them needs them as arguments.
+`cloud_sampler`, `num_points`); an export without them needs them as arguments. The metadata
+also names the training camera (`cloud_camera`, `cloud_render_size`) and its pose frame
+(`cloud_convention`, "opengl" for MuJoCo): a simulated stand-in passes that convention, a real
+camera the one its calibration gives (`convention=`, "opencv" by default).
 """
 
 from __future__ import annotations
@@ -59,6 +62,11 @@ class DepthToCloud:
         cls, metadata: Mapping[str, str], intrinsics: Intrinsics, **kwargs
     ) -> DepthToCloud:
         """Configured from an export's metadata (`OnnxPolicy.metadata`); kwargs override it."""
+        if metadata.get("point_dim", "3") != "3":
+            raise FastDPError(
+                f"this policy takes {metadata['point_dim']}-channel points (xyz + rgb); "
+                "DepthToCloud makes xyz clouds only"
+            )
         if "crop" not in kwargs and "cloud_crop_low" in metadata:
             crop = (_vector(metadata["cloud_crop_low"]), _vector(metadata["cloud_crop_high"]))
             kwargs["crop"] = crop

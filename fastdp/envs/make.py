@@ -59,6 +59,34 @@ def make_env(
     )
 
 
+def cloud_settings(task_id: str, camera: str | None = None) -> dict[str, Any]:
+    """How `make_env(task_id, camera=camera)` makes its point cloud, for an export's metadata.
+
+    Returns `crop_low`, `crop_high` (world xyz, metres), `sampler`, `camera` (the model's camera
+    name), `convention` (its pose frame: MuJoCo's cameras are "opengl") and `render_size`.
+    """
+    spec = get_task(task_id)
+    low, high = _task_crop(spec)
+    return {
+        "crop_low": low,
+        "crop_high": high,
+        "sampler": "fps",  # make_env's default: what `fastdp data collect` and the import record
+        "camera": camera or spec.default_camera,
+        "convention": "opengl",
+        "render_size": RENDER_SIZE,
+    }
+
+
+def _task_crop(spec: TaskSpec) -> tuple[np.ndarray, np.ndarray]:
+    """The workspace box (low xyz, high xyz) of the task's point cloud."""
+    if spec.suite == "adroit":
+        from fastdp.envs import adroit  # needs no gymnasium_robotics for the task table
+
+        task = adroit.adroit_task(spec.name)
+        return np.array(task.crop_low), np.array(task.crop_high)
+    return np.array(mw.CROP_LOW), np.array(mw.CROP_HIGH)
+
+
 def _state_env(
     spec: TaskSpec, steps: int, seed: int | None
 ) -> tuple[gym.Env, tuple[np.ndarray, np.ndarray], Callable, Callable[[gym.Env, Any], np.ndarray]]:
@@ -69,11 +97,9 @@ def _state_env(
 
         task = adroit.adroit_task(spec.name)
         env = adroit.AdroitTaskEnv(task, max_episode_steps=steps, seed=seed)
-        crop = (np.array(task.crop_low), np.array(task.crop_high))
-        return env, crop, adroit.adroit_agent_pos, adroit.adroit_full_state
+        return env, _task_crop(spec), adroit.adroit_agent_pos, adroit.adroit_full_state
     env = mw.MetaWorldTaskEnv(spec.env_id, max_episode_steps=steps, seed=seed)
-    crop = (np.array(mw.CROP_LOW), np.array(mw.CROP_HIGH))
-    return env, crop, mw.metaworld_agent_pos, mw.metaworld_full_state
+    return env, _task_crop(spec), mw.metaworld_agent_pos, mw.metaworld_full_state
 
 
 def make_expert(task_id: str) -> mw.MetaWorldExpert:

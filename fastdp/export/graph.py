@@ -43,7 +43,8 @@ class ExportResult:
 
 
 def export_run(run, out, **kwargs) -> ExportResult:
-    """Load a run or checkpoint (EMA weights) and `export_policy` it; task taken from its config."""
+    """Load a run or checkpoint (EMA weights) and `export_policy` it; task taken from its config
+    (the CLI passes `cloud=` from the task's env settings, which this room may not import)."""
     from fastdp.policy import FastDPPolicy, read_run_config
 
     config = read_run_config(run)
@@ -72,7 +73,8 @@ def export_policy(
     fused_scan: one `ai.fastdp::MambaInner` custom-op node per Mamba block and the PointNorm ops
     in the encoder (fastdp.deploy builds their library with the system C compiler on load), and
     the same graphs in stock ops beside them (`x.stock.onnx`, the no-compiler fallback);
-    cloud: the training cloud's `crop_low`, `crop_high` (xyz) and `sampler`, written as the
+    cloud: how the training cloud was made (`fastdp.envs.make.cloud_settings`: `crop_low`,
+    `crop_high` xyz, `sampler`, `camera`, `convention`, `render_size`), written as the
     `cloud_*` metadata that `fastdp.deploy.camera.DepthToCloud.from_metadata` reads.
     """
     import onnx
@@ -99,9 +101,7 @@ def export_policy(
         start, cfg.warmup_steps if warmup_steps is None else warmup_steps
     )
     metadata = _metadata(policy, task, cold_steps, warmup, warm_steps, opset, fused_scan)
-    for key, value in (cloud or {}).items():  # crop_low/crop_high (3 floats), sampler
-        text = ",".join(map(str, np.asarray(value).tolist())) if key != "sampler" else value
-        metadata[f"cloud_{key}"] = str(text)
+    metadata.update(_cloud_metadata(cloud or {}))
     out.parent.mkdir(parents=True, exist_ok=True)
     plans = [("cold", out, cold_steps)]
     if warmup:
@@ -136,6 +136,17 @@ def _write_stock_twin(policy, path, kind, timesteps, opset, metadata, fused_scan
     twin = {**metadata, "graph": kind, "fused_scan": "false", "stock_twin_of": path.name}
     _export_graph(graph, stock, kind, opset, twin, False)
     onnx.checker.check_model(onnx.load(str(stock)), full_check=True)
+
+
+def _cloud_metadata(cloud: dict) -> dict[str, str]:
+    """`cloud_<key>` strings: vectors (the crop box) comma-joined, the rest (sampler, camera,
+    convention, render size) as they are."""
+    metadata = {}
+    for key, value in cloud.items():
+        if not isinstance(value, str) and np.ndim(value) == 1:
+            value = ",".join(map(str, np.asarray(value, dtype=np.float64).tolist()))
+        metadata[f"cloud_{key}"] = str(value)
+    return metadata
 
 
 def _metadata(policy, task, cold_steps, warmup, warm_steps, opset, fused_scan) -> dict[str, str]:
