@@ -8,9 +8,14 @@ For FastDP warm (5 steps), FastDP cold (10) and the U-Net (10; the small preset 
 with Meta-World shapes (512 points, agent_pos 9, action 4, T_o 2, T_p 8). Also: MACs per chunk,
 this machine's measured matmul rate (a batch-1-shaped and a large one) and the latency floor they
 imply, and the node count of each ONNX graph. Weights are random: latency does not depend on them.
+Then the full deploy step a robot runs, on a real 128x128 Meta-World depth frame: depth -> cloud
+(`DepthToCloud`, the export's crop box, FPS to 512 points) -> `OnnxPolicy.act` (the fused export;
+a new chunk every `n_action_steps` steps, warm-started), and the issue-15 check: the fused warm
+chunk within 1.5x of the floor.
 
     python benchmarks/deploy.py                       # 1 thread
     python benchmarks/deploy.py --threads 2 --out docs/deploy_latency.md
+    python benchmarks/deploy.py --no-compile --only "FastDP warm" --torch-calls 20 --ort-calls 100
 """
 
 from __future__ import annotations
@@ -165,6 +170,83 @@ def run_case(case: Case, args, workdir: Path, rates: dict[str, float]) -> dict:
     return row
 
 
+def deploy_step(args, workdir: Path) -> dict:
+    """p50/p95 of one robot step (depth -> cloud -> action) and of its parts, on a real frame."""
+    from fastdp.deploy.camera import DepthToCloud
+    from fastdp.envs import make_env
+    from fastdp.envs.make import cloud_settings
+    from fastdp.geometry import Intrinsics
+
+    task = "metaworld/assembly"
+    env = make_env(task, num_points=512)
+    obs, _ = env.reset(seed=0)
+    cam, model, data = env.get_wrapper_attr("camera_id"), env.unwrapped.model, env.unwrapped.data
+    depth = env.get_wrapper_attr("render_depth")()  # (128, 128) float32 metres
+    pose = (data.cam_xpos[cam].copy(), data.cam_xmat[cam].reshape(3, 3).copy())
+    agent_pos = obs["agent_pos"]
+    intrinsics = Intrinsics.from_fovy(model.cam_fovy[cam], *depth.shape[::-1])
+    far = 0.99 * model.vis.map.zfar * model.stat.extent
+    env.close()
+
+    policy = make_policy(PolicyConfig(warmup_steps=5))
+    path = workdir / "deploy_step.onnx"
+    export_policy(
+        policy, path, verify=False, fused_scan=True, cloud=cloud_settings(task), task=task
+    )
+    runtime = OnnxPolicy(path, threads=args.threads, cache_dir=workdir / "cache")
+    to_cloud = DepthToCloud.from_metadata(
+        runtime.metadata, intrinsics, convention="opengl", max_depth=far
+    )
+    cloud_s, replan_s, queued_s = [], [], []
+    for step in range(5 + args.step_calls):
+        if step % 200 == 0:  # a new episode every 200 steps, as Meta-World's
+            runtime.reset(seed=step)
+        start = time.perf_counter()
+        cloud = to_cloud(depth, pose)
+        middle = time.perf_counter()
+        replans = runtime.n_replans
+        runtime.act({"point_cloud": cloud, "agent_pos": agent_pos})
+        end = time.perf_counter()
+        if step >= 5:  # the first steps warm the caches up
+            cloud_s.append(middle - start)
+            (replan_s if runtime.n_replans > replans else queued_s).append(end - middle)
+    cloud, replan, queued = (percentiles(s) for s in (cloud_s, replan_s, queued_s))  # ms
+    return {
+        "points_in_view": int((depth.reshape(-1) < far).sum()),
+        "cloud": cloud,
+        "act_replan": replan,
+        "act_queued": queued,
+        "step_replan_p50": cloud["p50"] + replan["p50"],
+        "step_queued_p50": cloud["p50"] + queued["p50"],
+        "n_action_steps": runtime.n_action_steps,
+    }
+
+
+def render_step(step: dict, rows: list[dict]) -> str:
+    """The deploy-step lines and the 1.5x-of-the-floor check, as markdown."""
+    lines = [
+        "| deploy step (fused export, 1 frame 128x128) | p50 ms | p95 ms |",
+        "|---|---|---|",
+        f"| depth -> cloud (DepthToCloud, {step['points_in_view']} px in view -> 512 FPS) "
+        f"| {step['cloud']['p50']:.2f} | {step['cloud']['p95']:.2f} |",
+        f"| act, replanning step (warm chunk) | {step['act_replan']['p50']:.2f} "
+        f"| {step['act_replan']['p95']:.2f} |",
+        f"| act, queued step | {step['act_queued']['p50']:.3f} | {step['act_queued']['p95']:.3f} |",
+        f"| full step depth -> action, replanning (p50 sum) | {step['step_replan_p50']:.2f} | |",
+        f"| full step, queued (p50 sum) | {step['step_queued_p50']:.2f} | |",
+    ]
+    warm = next((r for r in rows if "warm" in r["case"] and r["ort_fused"] is not None), None)
+    if warm is not None:
+        ratio = warm["ort_fused_vs_floor"]
+        verdict = "met" if ratio <= 1.5 else "not met"
+        lines.append(
+            f"\nissue 15 target, fused warm chunk within 1.5x of the floor: {ratio:.2f}x "
+            f"({warm['ort_fused']['p50']:.2f} ms vs {warm['floor_ms_large']:.2f} ms): {verdict}; "
+            f"stock {warm['ort_vs_floor']:.2f}x"
+        )
+    return "\n".join(lines) + "\n"
+
+
 def render(rows: list[dict], rates: dict[str, float], args) -> tuple[Table, str]:
     columns = [
         "case", "params", "MACs/chunk", "floor (large / b1 mm)", "eager p50 / p95",
@@ -222,6 +304,8 @@ def main() -> None:
     parser.add_argument("--ort-calls", type=int, default=200, help="timed calls, ONNX Runtime")
     parser.add_argument("--no-compile", action="store_true", help="skip torch.compile")
     parser.add_argument("--only", nargs="*", help="case names to run (default: all)")
+    parser.add_argument("--step-calls", type=int, default=200, help="timed robot steps")
+    parser.add_argument("--no-step", action="store_true", help="skip the depth -> action step")
     parser.add_argument("--out", type=Path, help="write the table: .md or .json")
     args = parser.parse_args()
     torch.set_num_threads(args.threads)
@@ -241,13 +325,21 @@ def main() -> None:
         for case in cases:
             console.print(f"[bold]{case.name}[/] ...")
             rows.append(run_case(case, args, Path(tmp), rates))
+        step = None
+        if not args.no_step:
+            console.print("[bold]deploy step[/] (depth -> cloud -> action) ...")
+            step = deploy_step(args, Path(tmp))
     table, markdown = render(rows, rates, args)
     console.print(table)
     console.print(markdown.splitlines()[-1])
+    if step is not None:
+        markdown += "\n" + render_step(step, rows)
+        console.print(render_step(step, rows))
     if args.out:
         args.out.parent.mkdir(parents=True, exist_ok=True)
         if args.out.suffix == ".json":
-            args.out.write_text(json.dumps({"rates_gflops": rates, "rows": rows}, indent=2))
+            result = {"rates_gflops": rates, "rows": rows, "deploy_step": step}
+            args.out.write_text(json.dumps(result, indent=2))
         else:
             args.out.write_text(markdown)
         console.print(f"wrote {args.out}")
