@@ -214,7 +214,7 @@ def render_tables(cells: list[dict]) -> str:
                 test = mcnemar_exact(c["outcomes"], control["outcomes"])
                 diff = (c["successes"] - control["successes"]) / c["episodes"]
                 delta = f"{diff:+.0%} vs {control['setting']}"
-                p = f"{test['p_value']:.3f}"
+                p = f"{test['p_value']:.2g}"
             sm = c["smoothness"]
             lines.append(
                 f"| {c['setting']} | {c['successes']}/{c['episodes']} ({c['success_rate']:.0%}) | "
