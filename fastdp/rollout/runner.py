@@ -203,9 +203,7 @@ class EpisodeResult:
     initial_obs_digest: str | None = None
     frames: list[tuple[int, np.ndarray, bool]] = field(default_factory=list)
     actions: list[np.ndarray] = field(default_factory=list)  # every action executed, each (A,)
-    chunk_starts: list[int] = field(
-        default_factory=list
-    )  # where each chunk begins in `actions`
+    chunk_starts: list[int] = field(default_factory=list)  # where each chunk begins in `actions`
 
 
 @dataclass
