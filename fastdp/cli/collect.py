@@ -50,12 +50,25 @@ def collect_command(
         "--max-episode-steps",
         help="Episode length [default: the task's, 200 for Meta-World].",
     ),
+    expert_config: list[str] = typer.Option(
+        None,
+        "--expert-config",
+        help="Planner setting of the Adroit MPC expert, KEY=VALUE, repeatable "
+        "(samples, horizon, iterations, knots, noise_std, temperature, replan_every, threads).",
+    ),
 ) -> None:
     """Run the task's scripted expert for full episodes and save the successful ones."""
     from fastdp.envs.registry import get_task
+    from fastdp.errors import FastDPError
     from fastdp.sources.collect import CollectConfig, collect
 
     spec = get_task(task)
+    settings = {}
+    for item in expert_config or []:
+        key, sep, value = item.partition("=")
+        if not sep or not key.strip():
+            raise FastDPError(f"--expert-config takes KEY=VALUE, got {item!r}")
+        settings[key.strip()] = value.strip()
     out = out if out is not None else Path("data") / f"{spec.id.replace('/', '_')}.zarr"
     config = CollectConfig(
         task=spec.id,
@@ -71,6 +84,7 @@ def collect_command(
         workers=workers,
         max_attempts=max_attempts,
         max_episode_steps=max_episode_steps,
+        expert_config=settings or None,
     )
     console = Console()
     bar = ProgressBar(
@@ -78,6 +92,7 @@ def collect_command(
         bar_column(),
         count_column(),
         text_column("kept [green]{task.fields[kept]}[/] failed [red]{task.fields[failed]}[/]"),
+        text_column("expert success {task.fields[success]:.0%}"),
         text_column("{task.fields[rate]:.0f} steps/s"),
         elapsed_column(),
         description=spec.id,
@@ -86,11 +101,16 @@ def collect_command(
         kept=0,
         failed=0,
         rate=0.0,
+        success=0.0,
     )
 
     def show(p) -> None:  # the first call comes once checks passed and work began
         bar.update(
-            completed=min(p.kept, episodes), kept=p.kept, failed=p.failed, rate=p.steps_per_s
+            completed=min(p.kept, episodes),
+            kept=p.kept,
+            failed=p.failed,
+            rate=p.steps_per_s,
+            success=p.success_rate,
         )
 
     try:

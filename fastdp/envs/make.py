@@ -102,11 +102,38 @@ def _state_env(
     return env, _task_crop(spec), mw.metaworld_agent_pos, mw.metaworld_full_state
 
 
-def make_expert(task_id: str) -> mw.MetaWorldExpert:
-    """The scripted expert of `task_id`: `expert.act(info["full_state"]) -> action`."""
+def expert_settings(task_id: str, expert_config: dict[str, object] | None = None) -> dict | None:
+    """The resolved planner settings of the task's expert (None for a scripted one), as saved
+    in a dataset's provenance; FastDPError for unknown or impossible `expert_config` values."""
+    spec = get_task(task_id)
+    if spec.suite == "adroit":
+        from dataclasses import asdict
+
+        from fastdp.envs import adroit_expert
+
+        return asdict(adroit_expert.expert_config(spec.name, expert_config))
+    if expert_config:
+        raise FastDPError(f"the scripted expert of '{spec.id}' takes no expert settings")
+    return None
+
+
+def make_expert(task_id: str, expert_config: dict[str, object] | None = None):
+    """The expert of `task_id`: `expert.act(info["full_state"]) -> action`.
+
+    Meta-World: the scripted policy. Adroit: the MPC planner (`fastdp.envs.adroit_expert`),
+    with `expert_config` overriding its `MPCConfig` (FastDPError for unknown or bad values);
+    call `expert.reset(seed)` at each episode start.
+    """
     spec = get_task(task_id)
     if spec.expert is None:
         raise FastDPError(
             f"task '{spec.id}' has no scripted expert; import recorded demonstrations instead"
         )
+    if spec.suite == "adroit":
+        from fastdp.envs import adroit_expert
+
+        config = adroit_expert.expert_config(spec.name, expert_config)
+        return adroit_expert.AdroitMPCExpert(spec.name, config)
+    if expert_config:
+        raise FastDPError(f"the scripted expert of '{spec.id}' takes no expert settings")
     return mw.MetaWorldExpert(spec.env_id)

@@ -51,6 +51,7 @@ def _metaworld_specs() -> list[TaskSpec]:
 def _adroit_specs() -> list[TaskSpec]:
     # the task list needs no gymnasium_robotics: fastdp.envs.adroit imports it only to build envs
     from fastdp.envs import adroit
+    from fastdp.envs.adroit_expert import EXPERT_NAME
 
     return [
         TaskSpec(
@@ -61,7 +62,7 @@ def _adroit_specs() -> list[TaskSpec]:
             action_dim=task.action_dim,
             agent_pos_dim=adroit.AGENT_POS_DIM,
             max_episode_steps=task.max_episode_steps,
-            expert=None,
+            expert=EXPERT_NAME,
             default_camera=adroit.CAMERA_NAME,
         )
         for task in adroit.ADROIT_TASKS.values()

@@ -32,6 +32,7 @@ _RESUME_KEYS = (
     "image",
     "max_episode_steps",
     "keep_failures",
+    "expert_config",
 )
 
 
@@ -52,6 +53,7 @@ class CollectConfig:
     workers: int = 1
     max_attempts: int | None = None  # default: 3 * episodes
     max_episode_steps: int | None = None  # default: the task's episode length
+    expert_config: dict[str, object] | None = None  # planner settings (Adroit's MPC expert)
 
 
 @dataclass
@@ -64,10 +66,16 @@ class CollectProgress:
     steps: int
     elapsed_s: float
     resumed_from: int = 0
+    attempts: int = 0
 
     @property
     def steps_per_s(self) -> float:
         return self.steps / self.elapsed_s if self.elapsed_s > 0 else 0.0
+
+    @property
+    def success_rate(self) -> float:
+        """The share of finished attempts in which the expert succeeded (0 before the first)."""
+        return (self.attempts - self.failed) / self.attempts if self.attempts else 0.0
 
 
 @dataclass
@@ -92,6 +100,8 @@ def run_expert_episode(env, expert, seed: int, image: bool) -> tuple[dict[str, n
     Returns the episode arrays (T leading) and whether any step succeeded.
     """
     obs, info = env.reset(seed=seed)
+    if hasattr(expert, "reset"):  # a planning expert draws its noise from the episode's seed
+        expert.reset(seed)
     steps: dict[str, list] = {"point_cloud": [], "state": [], "action": [], "full_state": []}
     if image:
         steps["img"] = []
@@ -125,7 +135,7 @@ def _make_worker(config: CollectConfig) -> tuple:
         image=config.image,
         max_episode_steps=config.max_episode_steps,
     )
-    return env, make_expert(config.task)
+    return env, make_expert(config.task, config.expert_config)
 
 
 def _exit_with_parent() -> None:
@@ -158,8 +168,15 @@ def _worker_attempt(attempt: int) -> tuple[int, dict[str, np.ndarray], bool]:
 
 
 # -- parent side -----------------------------------------------------------------------------
+def _close(env, expert) -> None:
+    env.close()
+    if hasattr(expert, "close"):
+        expert.close()
+
+
 def _provenance(config: CollectConfig, spec, camera: str, steps: int) -> dict:
     from fastdp.envs import metaworld as mw
+    from fastdp.envs.make import cloud_settings, expert_settings
 
     attrs = {
         "task": spec.id,
@@ -168,6 +185,7 @@ def _provenance(config: CollectConfig, spec, camera: str, steps: int) -> dict:
         "num_points": config.num_points,
         "seed": config.seed,
         "expert": spec.expert,
+        "expert_config": expert_settings(spec.id, config.expert_config),
         "image": config.image,
         "keep_failures": config.keep_failures,
         "max_episode_steps": steps,
@@ -181,6 +199,12 @@ def _provenance(config: CollectConfig, spec, camera: str, steps: int) -> dict:
     }
     if spec.suite == "metaworld":
         attrs.update(camera_pos=list(mw.CAMERA_POS), crop=[list(mw.CROP_LOW), list(mw.CROP_HIGH)])
+    else:
+        cloud = cloud_settings(spec.id, camera)
+        attrs.update(
+            agent_pos="24 hand joint angles (DP3's Adroit state)",
+            crop=[cloud["crop_low"].tolist(), cloud["crop_high"].tolist()],
+        )
     return attrs
 
 
@@ -294,8 +318,8 @@ def _open_buffer(config: CollectConfig, attrs: dict):
             f"{out} already exists; pass --resume to continue it or --overwrite to replace it"
         )
     # Build one env first so that a bad camera or missing GL fails before anything is written.
-    env, _expert = _make_worker(config)
-    env.close()
+    env, expert = _make_worker(config)
+    _close(env, expert)
     return ReplayBuffer.create(out, attrs=attrs, overwrite=config.overwrite)
 
 
@@ -329,6 +353,7 @@ class _Ledger:
                     self.steps,
                     self.elapsed_s(),
                     self.resumed_from,
+                    self.next_attempt,
                 )
             )
 
@@ -365,7 +390,7 @@ def _run_serial(config, first_attempt, max_attempts, kept, commit) -> None:
             commit(attempt, episode, success)
             attempt += 1
     finally:
-        env.close()
+        _close(env, expert)
 
 
 def _run_parallel(config, first_attempt, max_attempts, kept, commit) -> None:

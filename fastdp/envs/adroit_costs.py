@@ -1,0 +1,192 @@
+"""Task costs of the Adroit MPC expert, from privileged simulator state.
+
+Each cost reads the rollout states (K, H, nstate) of `mujoco.rollout` through `Probe`, which
+recomputes the kinematics of every state on a scratch MjData to get site and body positions,
+and returns a (K, H) running cost; `trajectory_cost` sums it over the horizon (the last step
+weighted as `TERMINAL_WEIGHT` steps). Success thresholds are the envs' own.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+
+import numpy as np
+
+TERMINAL_WEIGHT = 4.0
+
+
+class Probe:
+    """Positions of named sites / bodies and joint angles along rollout states."""
+
+    def __init__(self, model, sites=(), bodies=(), joints=()):
+        import mujoco
+
+        self.model = model
+        self.data = mujoco.MjData(model)
+        self.spec = mujoco.mjtState.mjSTATE_FULLPHYSICS
+        obj = mujoco.mjtObj
+        self.site_ids = {s: mujoco.mj_name2id(model, obj.mjOBJ_SITE, s) for s in sites}
+        self.body_ids = {b: mujoco.mj_name2id(model, obj.mjOBJ_BODY, b) for b in bodies}
+        self.joint_qpos = {
+            j: int(model.jnt_qposadr[mujoco.mj_name2id(model, obj.mjOBJ_JOINT, j)]) for j in joints
+        }
+        self.qpos_start = 1  # FULLPHYSICS: time, qpos, qvel, act, ...
+        self.qvel_start = 1 + model.nq
+
+    def read(self, states: np.ndarray) -> dict[str, np.ndarray]:
+        """{name: (..., 3) positions or (...) joint angles, 'qpos', 'qvel'} for states (..., S)."""
+        import mujoco
+
+        lead = states.shape[:-1]
+        flat = states.reshape(-1, states.shape[-1])
+        sites = list(self.site_ids.values())
+        bodies = list(self.body_ids.values())
+        site_xyz = np.empty((len(flat), len(sites), 3))
+        body_xyz = np.empty((len(flat), len(bodies), 3))
+        for i, state in enumerate(flat):
+            mujoco.mj_setState(self.model, self.data, state, self.spec)
+            mujoco.mj_kinematics(self.model, self.data)
+            site_xyz[i] = self.data.site_xpos[sites]
+            body_xyz[i] = self.data.xpos[bodies]
+        out = {}
+        for k, name in enumerate(self.site_ids):
+            out[name] = site_xyz[:, k].reshape(*lead, 3)
+        for k, name in enumerate(self.body_ids):
+            out[name] = body_xyz[:, k].reshape(*lead, 3)
+        qpos = states[..., self.qpos_start : self.qpos_start + self.model.nq]
+        out["qpos"] = qpos
+        out["qvel"] = states[..., self.qvel_start : self.qvel_start + self.model.nv]
+        for name, adr in self.joint_qpos.items():
+            out[name] = qpos[..., adr]
+        return out
+
+
+def _dist(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    return np.linalg.norm(a - b, axis=-1)
+
+
+def door_cost(p: dict[str, np.ndarray]) -> np.ndarray:
+    """Palm to handle, latch turned, hinge towards fully open (1.57 rad).
+
+    Once the door is ajar the palm has to leave the handle to push the door's inside, so
+    the reach term fades as the hinge opens.
+    """
+    reach = _dist(p["S_grasp"], p["S_handle"]) * np.clip((1.2 - p["door_hinge"]) / 0.6, 0.1, 1.0)
+    latch = np.clip(1.0 - p["latch"], 0.0, None)
+    hinge = np.clip(1.57 - p["door_hinge"], 0.0, None)
+    return reach + 0.5 * latch + 10.0 * hinge + 1e-4 * np.sum(p["qvel"] ** 2, axis=-1)
+
+
+def door_success(p: dict[str, np.ndarray]) -> np.ndarray:
+    return p["door_hinge"] >= 1.35
+
+
+# flexion joints of the four fingers and the thumb (0 = straight, 1.6 rad = bent)
+FLEXION_JOINTS = ("FFJ2", "FFJ1", "MFJ2", "MFJ1", "RFJ2", "RFJ1", "LFJ2", "LFJ1", "THJ1")
+
+
+def _open_hand_near(p: dict[str, np.ndarray], reach: np.ndarray) -> np.ndarray:
+    """How open the hand is (0: fingers bent by 1 rad) while the palm is within 7 cm."""
+    flexion = np.stack([p[j] for j in FLEXION_JOINTS], axis=-1)
+    return np.mean(np.clip(1.0 - flexion, 0.0, 1.0), axis=-1) * (reach < 0.07)
+
+
+def relocate_cost(p: dict[str, np.ndarray]) -> np.ndarray:
+    """Palm to ball, hand closed near the ball, ball off the table and to the target."""
+    reach = _dist(p["S_grasp"], p["Object"])
+    to_target = _dist(p["Object"], p["target"])
+    lifted = np.clip(0.1 - p["Object"][..., 2], 0.0, None)
+    grasp = _open_hand_near(p, reach)
+    velocity = 1e-4 * np.sum(p["qvel"] ** 2, axis=-1)
+    return reach + 0.5 * grasp + 3.0 * to_target + 2.0 * lifted + velocity
+
+
+def relocate_success(p: dict[str, np.ndarray]) -> np.ndarray:
+    return _dist(p["Object"], p["target"]) < 0.1
+
+
+def hammer_cost(p: dict[str, np.ndarray]) -> np.ndarray:
+    """Palm to the handle, hammer lifted, head to the nail, nail driven to its goal."""
+    reach = _dist(p["S_grasp"], p["Object"])
+    grasp = _open_hand_near(p, reach)
+    head = _dist(p["tool"], p["S_target"])
+    nail = _dist(p["S_target"], p["nail_goal"])
+    lifted = np.clip(0.1 - p["Object"][..., 2], 0.0, None)
+    velocity = 1e-4 * np.sum(p["qvel"] ** 2, axis=-1)
+    return reach + 0.5 * grasp + 0.5 * lifted + head + 10.0 * nail + velocity
+
+
+def hammer_success(p: dict[str, np.ndarray]) -> np.ndarray:
+    return _dist(p["S_target"], p["nail_goal"]) < 0.01
+
+
+def _pen_orientation(p: dict[str, np.ndarray]) -> tuple[np.ndarray, np.ndarray]:
+    pen = p["object_top"] - p["object_bottom"]
+    goal = p["target_top"] - p["target_bottom"]
+    pen = pen / np.linalg.norm(pen, axis=-1, keepdims=True)
+    goal = goal / np.linalg.norm(goal, axis=-1, keepdims=True)
+    return pen, goal
+
+
+def pen_cost(p: dict[str, np.ndarray]) -> np.ndarray:
+    """Pen axis to the goal axis, pen kept at the palm's goal ball (in the hand)."""
+    pen, goal = _pen_orientation(p)
+    misalign = 1.0 - np.sum(pen * goal, axis=-1)
+    position = _dist(p["Object"], p["eps_ball"])
+    dropped = np.clip(0.075 - p["Object"][..., 2], 0.0, None)
+    return misalign + 2.0 * position + 20.0 * dropped + 1e-4 * np.sum(p["qvel"] ** 2, axis=-1)
+
+
+def pen_success(p: dict[str, np.ndarray]) -> np.ndarray:
+    pen, goal = _pen_orientation(p)
+    return (_dist(p["Object"], p["eps_ball"]) < 0.075) & (np.sum(pen * goal, axis=-1) > 0.95)
+
+
+# task -> (sites, bodies, joints) the cost reads, cost, success
+TASK_COSTS: dict[str, tuple[dict[str, tuple[str, ...]], Callable, Callable]] = {
+    "door": (
+        {"sites": ("S_grasp", "S_handle"), "joints": ("latch", "door_hinge")},
+        door_cost,
+        door_success,
+    ),
+    "relocate": (
+        {"sites": ("S_grasp", "target"), "bodies": ("Object",), "joints": FLEXION_JOINTS},
+        relocate_cost,
+        relocate_success,
+    ),
+    "hammer": (
+        {
+            "sites": ("S_grasp", "tool", "S_target", "nail_goal"),
+            "bodies": ("Object",),
+            "joints": FLEXION_JOINTS,
+        },
+        hammer_cost,
+        hammer_success,
+    ),
+    "pen": (
+        {
+            "sites": ("object_top", "object_bottom", "target_top", "target_bottom", "eps_ball"),
+            "bodies": ("Object",),
+        },
+        pen_cost,
+        pen_success,
+    ),
+}
+
+
+def trajectory_cost(running: np.ndarray) -> np.ndarray:
+    """(K, H) running costs -> (K,): the mean over the horizon, the last step weighted more."""
+    weights = np.ones(running.shape[-1])
+    weights[-1] = TERMINAL_WEIGHT
+    return running @ weights / weights.sum()
+
+
+def task_cost(task: str, model) -> tuple[Callable[[np.ndarray], np.ndarray], Probe, Callable]:
+    """(cost over rollout states (K, H, S) -> (K,), its Probe, success over probed values)."""
+    names, running, success = TASK_COSTS[task]
+    probe = Probe(model, **names)
+
+    def cost(states: np.ndarray) -> np.ndarray:
+        return trajectory_cost(running(probe.read(states)))
+
+    return cost, probe, success

@@ -1,0 +1,191 @@
+"""The MPC planner (`fastdp.envs.mpc`) and the Adroit expert of `fastdp collect adroit/*`."""
+
+from __future__ import annotations
+
+import mujoco
+import numpy as np
+import pytest
+from helpers import run_cli
+
+from fastdp.envs.mpc import MPCConfig, MPCPlanner
+from fastdp.errors import FastDPError
+
+# A 1-DoF slide with a motor: the optimum is the cart at rest at x = 0.3.
+SLIDE_XML = """
+<mujoco>
+  <option timestep="0.02"/>
+  <worldbody>
+    <body name="cart">
+      <joint name="x" type="slide" axis="1 0 0" damping="0.5"/>
+      <geom type="box" size="0.05 0.05 0.05" mass="1"/>
+    </body>
+  </worldbody>
+  <actuator><motor joint="x" gear="1" ctrlrange="-1 1"/></actuator>
+</mujoco>
+"""
+TARGET = 0.3
+
+
+def slide_cost(states: np.ndarray) -> np.ndarray:
+    x, v = states[..., 1], states[..., 2]  # FULLPHYSICS: time, qpos, qvel
+    return np.mean((x - TARGET) ** 2 + 0.1 * v**2, axis=-1)
+
+
+def slide_planner(seed: int = 0, **settings) -> tuple[MPCPlanner, mujoco.MjModel, mujoco.MjData]:
+    model = mujoco.MjModel.from_xml_string(SLIDE_XML)
+    data = mujoco.MjData(model)
+    config = MPCConfig(samples=16, horizon=20, knots=4, noise_std=0.5).with_overrides(settings)
+    planner = MPCPlanner(model, [0.0], [1.0], 2, slide_cost, config)
+    planner.reset(np.zeros(1), seed=seed)
+    return planner, model, data
+
+
+def run_slide(planner, model, data, steps: int) -> list[float]:
+    actions = []
+    for _ in range(steps):
+        action = planner.step(planner.physics_state(data))
+        data.ctrl[:] = action
+        mujoco.mj_step(model, data, nstep=2)
+        actions.append(float(action[0]))
+    return actions
+
+
+@pytest.mark.parametrize("temperature", [0.1, 0.0])  # MPPI and best-of
+def test_planner_drives_a_slide_to_its_optimum(temperature):
+    planner, model, data = slide_planner(temperature=temperature)
+    start = planner.physics_state(data)
+    # searches from one state lower the nominal plan's cost (candidate 0 is the nominal)
+    nominal = [planner.search(start)[0] for _ in range(8)]
+    assert nominal[-1] < 0.7 * nominal[0]
+    planner.reset(np.zeros(1), seed=0)
+    run_slide(planner, model, data, 150)
+    assert abs(data.qpos[0] - TARGET) < 0.03 and abs(data.qvel[0]) < 0.1
+
+
+def test_rollout_states_are_those_of_mj_step():
+    planner, model, data = slide_planner()
+    plans = np.full((1, planner.config.horizon, 1), 0.7)
+    states = planner.rollout(planner.physics_state(data), plans)
+    data.ctrl[:] = 0.7
+    mujoco.mj_step(model, data, nstep=2 * 3)  # three env steps of frame skip 2
+    np.testing.assert_allclose(states[0, 2, 1:3], [data.qpos[0], data.qvel[0]], atol=1e-12)
+
+
+def test_same_seed_same_actions_other_seed_others():
+    first = run_slide(*slide_planner(seed=3), 10)
+    assert run_slide(*slide_planner(seed=3), 10) == first
+    assert run_slide(*slide_planner(seed=4), 10) != first
+    assert run_slide(*slide_planner(seed=3, threads=2), 10) == first  # threads change nothing
+
+
+@pytest.mark.parametrize(
+    "settings, message",
+    [
+        ({"samples": "1"}, "samples must be at least 2"),
+        ({"horizon": "0"}, "horizon must be at least 1"),
+        ({"knots": "9", "horizon": "4"}, "knots (9) cannot exceed the horizon (4)"),
+        ({"threads": "8"}, "threads must be at most 2"),
+        ({"noise_std": "-1"}, "noise_std must be in (0, 2]"),
+        ({"temperature": "-0.5"}, "temperature must be >= 0"),
+        ({"horizon": "ten"}, "horizon must be an integer, got 'ten'"),
+        ({"sampels": "8"}, "unknown expert setting 'sampels'"),
+    ],
+)
+def test_impossible_settings_are_one_clear_error(settings, message):
+    with pytest.raises(FastDPError) as error:
+        MPCConfig().with_overrides(settings)
+    assert message in str(error.value)
+
+
+# -- the Adroit expert ---------------------------------------------------------------------------
+
+adroit = pytest.importorskip("fastdp.envs.adroit")
+
+
+@pytest.fixture(scope="module")
+def door_env():
+    pytest.importorskip("gymnasium_robotics", reason="the adroit extra is not installed")
+    env = adroit.AdroitTaskEnv(adroit.adroit_task("door"), max_episode_steps=200)
+    yield env
+    env.close()
+
+
+def door_expert(**settings):
+    from fastdp.envs.make import make_expert
+
+    return make_expert("adroit/door", settings)
+
+
+def test_door_expert_opens_the_latch_and_the_hinge(door_env):
+    expert = door_expert(samples=12, horizon=10, replan_every=2)
+    _, info = door_env.reset(seed=2)
+    expert.reset(2)
+    sim = door_env.unwrapped
+    latch = sim.model.jnt_qposadr[mujoco.mj_name2id(sim.model, mujoco.mjtObj.mjOBJ_JOINT, "latch")]
+    for _ in range(70):
+        _, _, _, _, info = door_env.step(expert.act(info["full_state"]))
+    expert.close()
+    assert sim.data.qpos[latch] > 1.0  # the handle is turned
+    assert sim.data.qpos[sim.door_hinge_addrs] > 0.05  # and the door swings
+
+
+def test_door_expert_same_seed_same_actions(door_env):
+    runs = []
+    for seed in (5, 5, 6):
+        expert = door_expert(samples=4, horizon=4, knots=2)
+        _, info = door_env.reset(seed=1)
+        expert.reset(seed)
+        actions = []
+        for _ in range(4):
+            actions.append(expert.act(info["full_state"]))
+            _, _, _, _, info = door_env.step(actions[-1])
+        expert.close()
+        runs.append(np.stack(actions))
+    np.testing.assert_array_equal(runs[0], runs[1])
+    assert not np.array_equal(runs[0], runs[2])
+
+
+def test_collect_adroit_door_writes_a_dataset(tmp_path, monkeypatch, capsys, door_env):
+    from fastdp.data import ReplayBuffer
+
+    out = tmp_path / "door.zarr"
+    args = ["collect", "adroit/door", "-n", "1", "--out", out, "--max-episode-steps", "6"]
+    args += ["--keep-failures", "--workers", "1", "--seed", "3"]
+    args += ["--expert-config", "samples=4", "--expert-config", "horizon=3"]
+    code, stdout, err = run_cli(monkeypatch, capsys, *args)
+    assert code == 0, err
+    assert "saved 1 episodes" in stdout
+    buffer = ReplayBuffer.open(out)
+    episode = buffer.get_episode(0)
+    assert episode["point_cloud"].shape == (6, 512, 3) and episode["state"].shape == (6, 24)
+    assert episode["action"].shape == (6, 28) and episode["full_state"].shape == (6, 63)
+    assert np.all(np.abs(episode["action"]) <= 1.0)
+    attrs = buffer.attrs
+    assert attrs["expert"] == "AdroitMPCExpert" and attrs["camera"] == "fixed"
+    assert attrs["expert_config"]["samples"] == 4 and attrs["expert_config"]["horizon"] == 3
+    assert attrs["episode_success"] == [False] and len(attrs["episode_seeds"]) == 1
+    # resuming with other planner settings would mix two experts in one dataset
+    args[3] = "2"
+    code, _, err = run_cli(monkeypatch, capsys, *args[:-1], "horizon=4", "--resume")
+    assert code == 2 and "expert_config" in err
+
+
+@pytest.mark.parametrize(
+    "extra, message",
+    [
+        (["adroit/door", "--expert-config", "samples=1"], "samples must be at least 2"),
+        (["adroit/door", "--expert-config", "horizon"], "--expert-config takes KEY=VALUE"),
+        (["adroit/dor"], "unknown task 'adroit/dor'"),
+        (["metaworld/assembly", "--expert-config", "samples=8"], "takes no expert settings"),
+    ],
+)
+def test_collect_bad_input_one_line_exit_2(tmp_path, monkeypatch, capsys, extra, message):
+    out = tmp_path / "bad.zarr"
+    code, _, err = run_cli(monkeypatch, capsys, "collect", *extra, "--out", out)
+    assert code == 2 and message in err and len(err.strip().splitlines()) == 1
+    assert not out.exists()
+
+
+def test_tasks_names_the_adroit_expert(monkeypatch, capsys):
+    code, stdout, _ = run_cli(monkeypatch, capsys, "tasks", "--suite", "adroit")
+    assert code == 0 and stdout.count("AdroitMPCExpert") == 4
