@@ -10,9 +10,17 @@ untimed steps, then `--steps` timed ones; the table gives the median step.
 
 The FastDP breakdown times each part alone on the same batch: the data batch, the DP3 encoder's
 forward+backward, the backbone's forward+backward, and AdamW + EMA; "rest" is the full step minus
-those (normalization, noise, loss, Python). FastDP variants: 1 thread, without flushing denormals
-(`fastdp train` flushes them on CPU), batch 32 and 64, torch.compile of the loss (its compile time
-is in "first step"), and bf16 autocast of the loss's forward.
+those (normalization, noise, loss, Python). FastDP variants: the three speed-ups of `fastdp train`
+off, all together (`before`: the step as it was) and one at a time — `heap` (big tensors kept on
+glibc's heap, fastdp.training.setup), `winners` (the encoder's backward through the max-pool's
+winning points only, DP3Encoder.backward_through_winners), `scan_kernel` (the scan's C forward and
+backward, fastdp.policy.scan_kernel); 1 thread; without flushing denormals; batch 32 and 64;
+torch.compile of the loss (its compile time is in "first step"); bf16 autocast of the loss's
+forward.
+
+`--loss-steps N` also trains N steps from the same seed and batches with the speed-ups on and off
+and prints both loss curves' difference (they compute the same function and gradients, so the
+curves should agree within float32 noise).
 """
 
 from __future__ import annotations
@@ -29,8 +37,11 @@ import torch
 
 from fastdp.data import ReplayBuffer
 from fastdp.data.dataset import PointCloudDataset
+from fastdp.policy import scan_kernel
 from fastdp.policy.config import UNET_SMALL_DOWN_DIMS, PolicyConfig
+from fastdp.policy.encoder import DP3Encoder
 from fastdp.training.ema import EMA
+from fastdp.training.setup import _glibc_heap_for_big_tensors
 from fastdp.training.step import LossModule, lr_lambda, train_step
 
 SHAPES = {"action_dim": 4, "agent_pos_dim": 9, "num_points": 512, "point_dim": 3}
@@ -96,6 +107,33 @@ class Trainer:
         return train_step(
             self.model, self.policy, batch, self.optimizer, self.scheduler, self.ema, 1
         )
+
+
+SPEEDUPS = ("heap", "winners", "scan_kernel")
+
+
+def loss_curves(dataset, steps: int, batch_size: int) -> dict:
+    """The first `steps` losses of FastDP from seed 0, speed-ups on and off (same batches)."""
+    curves = {}
+    for label, options in (("on", {}), ("off", {"before": True})):
+        set_speedups(options)
+        trainer = Trainer(CONFIGS["fastdp"], dataset)
+        start = time.perf_counter()
+        curves[label] = [trainer.step(trainer.batch(batch_size)) for _ in range(steps)]
+        curves[f"{label}_s"] = time.perf_counter() - start
+    set_speedups({})
+    on, off = np.array(curves["on"]), np.array(curves["off"])
+    curves["max_abs_diff"] = float(np.abs(on - off).max())
+    curves["max_rel_diff"] = float((np.abs(on - off) / np.abs(off)).max())
+    return curves
+
+
+def set_speedups(options: dict) -> None:
+    """The three speed-ups of `fastdp train`, each on unless `options` turns it off."""
+    before = options.get("before", False)
+    _glibc_heap_for_big_tensors(options.get("heap", not before))
+    DP3Encoder.backward_through_winners = options.get("winners", not before)
+    scan_kernel.set_enabled(options.get("scan_kernel", not before))
 
 
 def timed(fn, repeats: int) -> list[float]:
@@ -171,6 +209,7 @@ def run_variant(dataset, name: str, options: dict, args) -> dict:
     batch_size = options.get("batch_size", args.batch_size)
     torch.set_num_threads(threads)
     torch.set_flush_denormal(options.get("flush_denormal", True))  # train() flushes on CPU
+    set_speedups(options)
     label = ", ".join(f"{k}={v}" for k, v in options.items()) or "as `fastdp train`"
     row = {"config": name, "variant": label, "threads": threads, "batch_size": batch_size}
     try:
@@ -195,12 +234,27 @@ def main() -> None:
     parser.add_argument("--warmup", type=int, default=2, help="untimed steps first")
     parser.add_argument("--configs", default="fastdp,unet-small,unet-full")
     parser.add_argument("--no-variants", action="store_true", help="only the default step")
+    parser.add_argument(
+        "--only-speedups",
+        action="store_true",
+        help="of the FastDP variants only `before` and the three speed-ups off",
+    )
+    parser.add_argument(
+        "--loss-steps",
+        type=int,
+        default=0,
+        help="also compare N-step loss curves with the speed-ups on and off",
+    )
     parser.add_argument("--out", type=Path, help="write results (.json or .md)")
     args = parser.parse_args()
 
     runs = [(name, {}) for name in args.configs.split(",")]
     if not args.no_variants and "fastdp" in args.configs:
         runs[1:1] = [
+            ("fastdp", {"before": True}),
+            ("fastdp", {"heap": False}),
+            ("fastdp", {"winners": False}),
+            ("fastdp", {"scan_kernel": False}),
             ("fastdp", {"threads": 1}),
             ("fastdp", {"flush_denormal": False}),
             ("fastdp", {"batch_size": 32}),
@@ -208,6 +262,8 @@ def main() -> None:
             ("fastdp", {"compile_loss": True}),
             ("fastdp", {"bf16": True}),
         ]
+        if args.only_speedups:
+            runs = [r for r in runs if r[0] != "fastdp" or set(r[1]) <= {"before", *SPEEDUPS}]
     rows = []
     with tempfile.TemporaryDirectory() as tmp:
         dataset = synthetic_dataset(Path(tmp) / "bench.zarr")
@@ -223,6 +279,8 @@ def main() -> None:
                     f"(first step {row['first_step_s']:.1f} s)",
                     flush=True,
                 )
+
+        curves = loss_curves(dataset, args.loss_steps, args.batch_size) if args.loss_steps else None
 
     header = f"median of {args.steps} steps after {args.warmup}, torch {torch.__version__}"
     lines = [f"Training step ({header})", ""]
@@ -248,12 +306,22 @@ def main() -> None:
         for part, ms in [*parts.items(), ("rest (norm., noise, loss, Python)", rest)]:
             lines.append(f"| {part} | {ms:.0f} | {100 * ms / full:.0f}% |")
         lines.append(f"| full step | {full:.0f} | 100% |")
+    if curves:
+        on, off = curves["on"], curves["off"]
+        lines += [
+            "",
+            f"Loss curves, {len(on)} steps from seed 0, same batches: speed-ups on vs "
+            f"off: max |difference| {curves['max_abs_diff']:.2e} (relative "
+            f"{curves['max_rel_diff']:.2e}); first loss {on[0]:.4f} vs {off[0]:.4f}, "
+            f"last {on[-1]:.4f} vs {off[-1]:.4f}; {curves['on_s']:.0f} s vs "
+            f"{curves['off_s']:.0f} s",
+        ]
     table = "\n".join(lines)
     print("\n" + table)
     if args.out:
         args.out.parent.mkdir(parents=True, exist_ok=True)
         if args.out.suffix == ".json":
-            args.out.write_text(json.dumps({"rows": rows}, indent=2) + "\n")
+            args.out.write_text(json.dumps({"rows": rows, "loss_curves": curves}, indent=2) + "\n")
         else:
             args.out.write_text(table + "\n")
 

@@ -50,3 +50,16 @@ def test_wilson_interval_known_values():
     lo, hi = wilson_interval(95, 100)
     assert (round(lo, 3), round(hi, 3)) == (0.888, 0.978)
     assert wilson_interval(0, 0) == (0.0, 1.0)
+
+
+def test_reward_progress_finds_the_step_an_episode_stalls_at():
+    from fastdp.rollout.stats import reward_progress
+
+    # rises at steps 2, 3, 4 (1-based), then flat: stalls after step 4
+    assert reward_progress([0, 1, 2, 3, 3, 3, 3]) == {"best_reward": 3.0, "stall_step": 4}
+    # a late jump counts; a dip afterwards does not undo it
+    assert reward_progress([0, 1, 1, 1, 9, 2]) == {"best_reward": 9.0, "stall_step": 5}
+    # rises below 1% of the best are noise, not progress
+    assert reward_progress([0, 10, 10.05, 10.08])["stall_step"] == 2
+    assert reward_progress([5, 4, 3])["stall_step"] == 1  # never improved on its first step
+    assert reward_progress([]) == {"best_reward": None, "stall_step": None}

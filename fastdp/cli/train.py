@@ -83,7 +83,9 @@ def train_command(
         help="UNet down dims: full 512-1024-2048 (255M) or small 184-368-736 (35.7M, near "
         "the paper's 35.5M). (default: full)",
     ),
-    epochs: int = typer.Option(None, help="Epochs to plan the run over. (default: 3000)"),
+    epochs: int = typer.Option(
+        None, help="Epochs to plan the run over; with --budget-minutes, the most. (default: 3000)"
+    ),
     batch_size: int = typer.Option(
         None, help="Batch size, per process under torchrun. (default: 128)"
     ),
@@ -107,6 +109,11 @@ def train_command(
     env: str = typer.Option(None, help="Task to evaluate on. (default: the dataset's task)"),
     max_minutes: float = typer.Option(
         None, help="Time budget: stop after the epoch in which it runs out, writing final."
+    ),
+    budget_minutes: float = typer.Option(
+        None,
+        help="Plan the run to this many minutes: the epochs that fit (at most --epochs) and the "
+        "LR schedule over them, measured from the first epochs. The CPU user's one flag.",
     ),
     threads: int = typer.Option(None, help="torch.set_num_threads. (default: torch's default)"),
     val_ratio: float = typer.Option(
@@ -169,6 +176,7 @@ def train_command(
             "eval_workers": eval_workers,
             "env": env,
             "max_minutes": max_minutes,
+            "budget_minutes": budget_minutes,
             "threads": threads,
             "val_ratio": val_ratio,
             "logger": logger,

@@ -67,16 +67,56 @@ class DP3Encoder(nn.Module):
         self.out_dim = out_dim + state_mlp_dims[-1]
 
     num_points: int | None = None  # points per cloud when fixed (the export: constant reshapes)
+    # training: the MLP's backward on the points that win a max only (see _pool_through_winners);
+    # False runs autograd through every point (benchmarks/train_throughput.py compares the two)
+    backward_through_winners: bool = True
 
     def forward(self, point_cloud: torch.Tensor, agent_pos: torch.Tensor) -> torch.Tensor:
         num_points = self.num_points or point_cloud.shape[-2]
         # the points of all clouds as one (B N, C) matrix: each layer is one matmul
         x = point_cloud[..., : self.point_dim].reshape(-1, self.point_dim)
+        needs_grad = torch.is_grad_enabled() and self.point_mlp[0].linear.weight.requires_grad
+        if needs_grad and self.backward_through_winners and not torch.jit.is_tracing():
+            pooled = self._pool_through_winners(x, num_points)
+        else:
+            pooled = self._pool(x, num_points)
+        return torch.cat([self.point_proj(pooled), self.state_mlp(agent_pos)], dim=-1)
+
+    def _pool(self, x: torch.Tensor, num_points: int) -> torch.Tensor:
+        """The per-point MLP on rows (M N, C_in), max over each cloud's points -> (M, C_out)."""
         *layers, last = self.point_mlp
         for layer in layers:
             x = layer(x)
-        pooled = last.max_over_points(x, num_points)  # (B, channels[-1])
-        return torch.cat([self.point_proj(pooled), self.state_mlp(agent_pos)], dim=-1)
+        return last.max_over_points(x, num_points)
+
+    def _pool_through_winners(self, x: torch.Tensor, num_points: int) -> torch.Tensor:
+        """`_pool` with the same values and gradients, for training.
+
+        The max over points passes gradient only to the point that wins each (cloud, channel);
+        every other point's whole MLP path gets zero gradient. So: find the winners without
+        autograd, then run the MLP with autograd on the winning points alone (about a quarter of
+        the points: 23% on Stick-Push clouds), which saves most of the backward pass.
+        """
+        clouds = x.shape[0] // num_points
+        with torch.no_grad():
+            *layers, last = self.point_mlp
+            h = x
+            for layer in layers:
+                h = layer(h)
+            z = last.norm(last.linear(h)).view(clouds, num_points, -1)  # (M, N, C_out)
+            # (M, C_out): the point index of each channel's max (max's indices: 1.7x faster here
+            # than argmax over a non-last dim)
+            winner = z.max(dim=1).indices
+            winner += torch.arange(clouds, device=x.device)[:, None] * num_points  # row in x
+            is_winner = torch.zeros(x.shape[0], dtype=torch.bool, device=x.device)
+            is_winner[winner.reshape(-1)] = True
+            rows = is_winner.nonzero().squeeze(1)  # (R,) winning rows, ascending
+            slot = torch.cumsum(is_winner, 0) - 1  # row of x -> its position among `rows`
+            winner_slot = slot[winner]  # (M, C_out)
+        h = x[rows]
+        for layer in self.point_mlp:  # the last layer's ReLU too: max(relu) = relu(max)
+            h = layer(h)
+        return h.gather(0, winner_slot)  # (M, C_out): out[m, c] = h[winner_slot[m, c], c]
 
 
 class DiffusionStepEmbedding(nn.Module):

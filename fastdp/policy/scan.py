@@ -11,13 +11,17 @@ The recurrence runs over time, one fused multiply-add per token (`linear_recurre
 implementation; fastdp/deploy/ops/fastdp_ops.c has the C form, tested against it): our
 sequences are 8-32 tokens, where this beats a closed form with an (L, L) mask by 7-100x on CPU
 (docs/policy.md). The states are kept (b, l, n, d), channels last, the layout the ONNX export
-traces as well. Training goes through `_Recurrence`, whose backward is written by hand.
+traces as well. Training goes through `_Recurrence`, whose backward is written by hand, or, where
+a C compiler is at hand, through the C form of forward and backward (fastdp/policy/scan_kernel.py,
+tested against this one), which keeps the states in cache instead of ~12 passes over them.
 """
 
 from __future__ import annotations
 
 import torch
 import torch.nn.functional as F
+
+from fastdp.policy import scan_kernel
 
 try:  # the fused CUDA kernel, only when mamba_ssm is installed with its extension
     from mamba_ssm.ops.selective_scan_interface import selective_scan_fn as _cuda_selective_scan
@@ -94,7 +98,7 @@ def selective_scan_tokens(
     """The scan in token-major layout: u, delta, z (b, l, d); A (d, n); B, C (b, l, n) -> (b, l, d).
 
     method: "loop" | "cuda" | None (None: the CUDA kernel for CUDA tensors when mamba_ssm is
-    installed, else "loop").
+    installed; on CPU when training, fastdp's C kernel where it builds; else "loop").
     """
     if method == "cuda" or (method is None and u.is_cuda and _cuda_selective_scan is not None):
         out = _cuda_selective_scan(
@@ -108,15 +112,23 @@ def selective_scan_tokens(
         delta = delta + delta_bias
     if delta_softplus:
         delta = F.softplus(delta)
-    # A^T contiguous: autograd then sums A's gradient into a dense (n, d) tensor, ~3x faster
-    decay = (delta.unsqueeze(2) * A.T.contiguous()).exp_()  # (b, l, 1, d) * (n, d) -> (b, l, n, d)
-    drive = B.unsqueeze(-1) * (delta * u).unsqueeze(2)  # (b, l, n, 1) * (b, l, 1, d)
-    y = _scan_loop(decay, drive, C)
+    if method is None and scan_kernel.applies(u, delta, A, B, C):  # "loop": PyTorch's alone
+        y = scan_kernel.KernelScan.apply(u, delta, A, B, C)
+    else:
+        y = _scan_torch(u, delta, A, B, C)
     if D is not None:
         y = torch.addcmul(y, u, D)
     if z is not None:
         y = y * F.silu(z)
     return y
+
+
+def _scan_torch(u, delta, A, B, C) -> torch.Tensor:
+    """y_t = <C_t, h_t>, h_t = exp(delta_t A) h_{t-1} + B_t delta_t u_t: (b, l, d), without D, z."""
+    # A^T contiguous: autograd then sums A's gradient into a dense (n, d) tensor, ~3x faster
+    decay = (delta.unsqueeze(2) * A.T.contiguous()).exp_()  # (b, l, 1, d) * (n, d) -> (b, l, n, d)
+    drive = B.unsqueeze(-1) * (delta * u).unsqueeze(2)  # (b, l, n, 1) * (b, l, 1, d)
+    return _scan_loop(decay, drive, C)
 
 
 def selective_scan(

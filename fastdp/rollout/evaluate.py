@@ -19,7 +19,12 @@ from fastdp.rollout.runner import (
     PolicyCall,
     run_episodes,
 )
-from fastdp.rollout.stats import action_smoothness, latency_stats, wilson_interval
+from fastdp.rollout.stats import (
+    action_smoothness,
+    latency_stats,
+    reward_progress,
+    wilson_interval,
+)
 from fastdp.rollout.video import VIDEO_SIZE, write_video
 
 __all__ = ["check_env_fits", "check_policy_fits", "evaluate", "latency_stats", "wilson_interval"]
@@ -58,6 +63,7 @@ def summarize(
                 "error": r.error,
                 "initial_obs_digest": r.initial_obs_digest,
                 **s,
+                **reward_progress(r.rewards),
             }
             for r, s in zip(results, smooth, strict=True)
         ],

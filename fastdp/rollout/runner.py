@@ -204,6 +204,7 @@ class EpisodeResult:
     frames: list[tuple[int, np.ndarray, bool]] = field(default_factory=list)
     actions: list[np.ndarray] = field(default_factory=list)  # every action executed, each (A,)
     chunk_starts: list[int] = field(default_factory=list)  # where each chunk begins in `actions`
+    rewards: list[float] = field(default_factory=list)  # every env step's reward
 
 
 @dataclass
@@ -260,6 +261,7 @@ class EpisodeState:
 
     def _absorb_steps(self, log: StepLog) -> None:
         r = self.result
+        r.rewards.extend(log.rewards)
         for i, (reward, success) in enumerate(zip(log.rewards, log.success, strict=True)):
             r.episode_return += reward
             if success and not r.success:

@@ -80,6 +80,22 @@ def action_smoothness(actions: Sequence[np.ndarray], chunk_starts: Sequence[int]
     }
 
 
+def reward_progress(rewards: Sequence[float], share: float = 0.01) -> dict:
+    """Where an episode stops making progress, from its per-step (shaped) rewards.
+
+    `best_reward`: the highest step reward reached (Meta-World's shaped reward: 10 is the goal,
+    its stages — reach, grasp, move — lie below); `stall_step`: the first step after which the
+    best reward so far never again grows by more than `share` of `best_reward` (the step it
+    stalls at; None for an empty episode).
+    """
+    if not len(rewards):
+        return {"best_reward": None, "stall_step": None}
+    best = np.maximum.accumulate(np.asarray(rewards, dtype=np.float64))  # (T,) running best
+    top = float(best[-1])
+    rises = np.flatnonzero(np.diff(best) > share * abs(top))  # best[i + 1] rose over best[i]
+    return {"best_reward": top, "stall_step": int(rises[-1]) + 2 if rises.size else 1}
+
+
 def mcnemar_exact(first: Sequence[bool], second: Sequence[bool]) -> dict:
     """Exact McNemar test on paired binary outcomes (the same episodes under two settings).
 

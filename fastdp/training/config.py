@@ -35,6 +35,7 @@ class TrainConfig:
     eval_workers: int = 1
     env: str | None = None  # task to evaluate on; None: the dataset's `task` attribute
     max_minutes: float | None = None  # stop after the epoch in which this budget runs out
+    budget_minutes: float | None = None  # plan the run (epochs, LR schedule) to this time
     device: str = "auto"  # auto | cpu | cuda | cuda:N
     threads: int | None = None  # torch.set_num_threads while training; None: torch's default
     logger: str = "none"  # none | tensorboard | wandb (fastdp.training.loggers); absent in old runs
@@ -47,8 +48,10 @@ class TrainConfig:
             raise FastDPError("eval_every and lr_warmup_steps must be >= 0 and lr > 0")
         if self.logger not in LOGGERS:
             raise FastDPError(f"logger must be one of {', '.join(LOGGERS)}, not {self.logger!r}")
-        if self.max_minutes is not None and self.max_minutes <= 0:
-            raise FastDPError(f"max_minutes must be positive, got {self.max_minutes}")
+        for name in ("max_minutes", "budget_minutes"):
+            value = getattr(self, name)
+            if value is not None and value <= 0:
+                raise FastDPError(f"{name} must be positive, got {value}")
 
     def to_dict(self) -> dict:
         return dataclasses.asdict(self)

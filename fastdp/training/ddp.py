@@ -77,13 +77,18 @@ def mean_over_ranks(value: torch.Tensor, world: int) -> float:
     return float(value)
 
 
+def from_rank0(value, world: int):
+    """Rank 0's `value` (a picklable object) on every rank."""
+    if world > 1:
+        holder = [value]
+        dist.broadcast_object_list(holder, src=0)
+        value = holder[0]
+    return value
+
+
 def rank0_decides(flag: bool, world: int) -> bool:
     """Rank 0's `flag` on every rank (so that all stop at the same epoch)."""
-    if world > 1:
-        holder = [flag]
-        dist.broadcast_object_list(holder, src=0)
-        flag = holder[0]
-    return bool(flag)
+    return bool(from_rank0(flag, world))
 
 
 def gather_rng(world: int, rank: int) -> list[dict]:

@@ -34,6 +34,7 @@ class TrainProgress:
         self, enabled: bool, console: Console | None, start_epoch: int, epochs: int,
         steps_per_epoch: int,
     ) -> None:  # fmt: skip
+        self._start_epoch, self._steps_per_epoch = start_epoch, steps_per_epoch
         self._bar = ProgressBar(
             text_column("epoch {task.fields[epoch]}/{task.fields[epochs]}"),
             bar_column(width=20),
@@ -48,6 +49,11 @@ class TrainProgress:
             enabled=enabled,
             epoch=0, epochs=epochs, loss=float("nan"), lr=0.0, rate=0.0,
         )  # fmt: skip
+
+    def plan(self, epochs: int) -> None:
+        """The run now ends after `epochs` (a time budget planned it)."""
+        self._bar.update(total=max(0, epochs - self._start_epoch) * self._steps_per_epoch,
+                         epochs=epochs)  # fmt: skip
 
     def advance(self, epoch: int, loss: float, lr: float, samples_per_s: float) -> None:
         """One step done, in (1-based) `epoch`."""

@@ -21,7 +21,7 @@ from rich.console import Console
 import fastdp
 from fastdp.errors import FastDPError
 from fastdp.policy.config import PolicyConfig
-from fastdp.training import ddp, display, evaluation, loggers, plots, rng, setup
+from fastdp.training import budget, ddp, display, evaluation, loggers, plots, rng, setup
 from fastdp.training.config import TrainConfig
 from fastdp.training.ema import EMA
 from fastdp.training.run_io import RunDir
@@ -81,6 +81,7 @@ class Counters:
     time_before: float = 0.0  # seconds of training loop in earlier sessions of this run
     evals: list[dict] = field(default_factory=list)
     last_loss: float = float("nan")
+    planned_epochs: int | None = None  # with a time budget: the epochs planned to fit it
     session_start: float = field(default_factory=time.perf_counter)
 
     def time_s(self) -> float:
@@ -131,7 +132,7 @@ def train(
         latest = run.latest if resume else None
         opt = _optimisation(policy_config, train_set, config, device, ranks, latest)
         if resume:
-            counters = _restore(opt, run.load_trainer_state(), ranks.rank)
+            counters = _restore(opt, run.load_trainer_state(), ranks.rank, config)
             if ranks.is_main:
                 run.truncate_metrics(counters.epoch)
                 console.print(f"resuming {run.path} after epoch {counters.epoch} "
@@ -155,6 +156,8 @@ def train(
                                     config.batch_size)  # fmt: skip
                 record = _train_epoch(opt, train_set, order, counters, bar, run, device, ranks)
                 done = counters.epoch = epoch + 1
+                if config.budget_minutes:
+                    _follow_budget(opt, config, counters, ranks, bar, first_evaluation=False)
                 stop_reason = _stop_reason(done, config, stop_after_epoch, counters, ranks.world)
                 last = done == config.epochs or stop_reason is not None
                 checkpoint_due = last or done % config.checkpoint_every == 0
@@ -167,6 +170,8 @@ def train(
                     record.update(success_rate=result["success_rate"], success_ci95=result["ci95"])
                     counters.evals.append({"epoch": done, "success_rate": result["success_rate"]})
                     bar.print(display.describe_evaluation(done, result, task))
+                    if config.budget_minutes and len(counters.evals) == 1 and not last:
+                        _follow_budget(opt, config, counters, ranks, bar, first_evaluation=True)
                 if ranks.is_main:
                     run.append_metrics(record)
                     logger.log_epoch(record, result if evaluate_now else None)
@@ -174,7 +179,11 @@ def train(
                     _save_checkpoint(run, opt, counters, meta, ranks, final=last)
                     if ranks.is_main:
                         plots.plot_curves(run.read_metrics(), run.path)
-                        bar.print(display.describe_record(record, config.epochs))
+                        bar.print(
+                            display.describe_record(
+                                record, counters.planned_epochs or config.epochs
+                            )
+                        )
                 if stop_reason:
                     break
 
@@ -226,7 +235,19 @@ def _optimisation(
     return Optimisation(policy, ema, optimizer, scheduler, steps_per_epoch)
 
 
-def _restore(opt: Optimisation, state: dict, rank: int) -> Counters:
+def _follow_budget(opt: Optimisation, config, counters: Counters, ranks, bar, first_evaluation):
+    """With --budget-minutes: (re-)plan the epochs that fit and the LR schedule over them."""
+    if not budget.should_replan(counters.epoch, counters.planned_epochs, first_evaluation):
+        return
+    planned = budget.epochs_that_fit(
+        counters.epoch, counters.time_s(), config.budget_minutes * 60, config.epochs
+    )
+    counters.planned_epochs = planned = int(ddp.from_rank0(planned, ranks.world))  # rank 0's
+    budget.plan_schedule(opt.scheduler, planned, opt.steps_per_epoch, config.lr_warmup_steps)
+    bar.plan(planned)
+
+
+def _restore(opt: Optimisation, state: dict, rank: int, config: TrainConfig) -> Counters:
     """Put the trainer state of `latest` into `opt` and this rank's RNGs; how far the run was."""
     if state["steps_per_epoch"] != opt.steps_per_epoch:
         raise FastDPError(
@@ -237,12 +258,18 @@ def _restore(opt: Optimisation, state: dict, rank: int) -> Counters:
     opt.scheduler.load_state_dict(state["lr_scheduler"])
     opt.ema.load_state_dict(state["ema"])
     rng.restore_rng_state(state["rng"][min(rank, len(state["rng"]) - 1)])
-    return Counters(
+    counters = Counters(
         epoch=int(state["epoch"]),
         step=int(state["step"]),
         time_before=float(state["time_s"]),
         evals=list(state["evals"]),
+        planned_epochs=state.get("planned_epochs"),
     )
+    if counters.planned_epochs is not None:  # the schedule that the budget planned
+        budget.plan_schedule(
+            opt.scheduler, counters.planned_epochs, opt.steps_per_epoch, config.lr_warmup_steps
+        )
+    return counters
 
 
 def _train_epoch(
@@ -286,6 +313,8 @@ def _stop_reason(done: int, config: TrainConfig, stop_after_epoch, counters, wor
     if done >= config.epochs:
         return None
     reason = None
+    if counters.planned_epochs is not None and done >= counters.planned_epochs:
+        reason = f"time budget of {config.budget_minutes:g} min: the {done} epochs planned are done"
     if stop_after_epoch is not None and done >= stop_after_epoch:
         reason = f"stopped after epoch {done} as asked"
     if config.max_minutes is not None:
@@ -314,6 +343,7 @@ def _save_checkpoint(
             "rng": rng_states,
             "time_s": counters.time_s(),
             "evals": counters.evals,
+            "planned_epochs": counters.planned_epochs,
         }
 
         def write(tmp: Path) -> None:
@@ -337,6 +367,7 @@ def _summary(run: RunDir, counters: Counters, record: dict, stop_reason: str | N
         "time_s": record.get("time_s", counters.time_before),
         "samples_per_s": record.get("samples_per_s"),
         "stopped": stop_reason,
+        "planned_epochs": counters.planned_epochs,
         "evaluations": counters.evals,
         "protocol_score": protocol_score(rates),
         "last_success_rate": rates[-1] if rates else None,

@@ -3,6 +3,9 @@ dataset and the policy's shapes, and the checks of the run directory and the eva
 
 from __future__ import annotations
 
+import ctypes
+import ctypes.util
+import sys
 from collections.abc import Iterator
 from contextlib import contextmanager
 from pathlib import Path
@@ -52,13 +55,39 @@ def torch_settings(device: torch.device, threads: int | None) -> Iterator[None]:
     # CPU arithmetic on those is slow (sqrt of 1M denormals: 8.7 ms vs 0.5 ms on this 2-core VM,
     # and whole AdamW steps were seen 10x slower); flush them to zero.
     flushing = device.type == "cpu" and torch.set_flush_denormal(True)
+    heap = device.type == "cpu" and _glibc_heap_for_big_tensors(True)
     try:
         yield
     finally:
+        if heap:
+            _glibc_heap_for_big_tensors(False)
         if flushing:
             torch.set_flush_denormal(False)
         if threads:
             torch.set_num_threads(previous_threads)
+
+
+_M_TRIM_THRESHOLD, _M_MMAP_MAX = -1, -4  # mallopt parameters (glibc's malloc.h)
+_GLIBC_DEFAULTS = {_M_TRIM_THRESHOLD: 128 * 1024, _M_MMAP_MAX: 65536}
+
+
+def _glibc_heap_for_big_tensors(on: bool) -> bool:
+    """Serve big allocations from the heap and keep freed memory (glibc), or put back the defaults.
+
+    glibc maps every allocation over its mmap threshold (at most 32 MB) with its own mmap and
+    unmaps it when freed, so each step's large activations (the encoder's are (256 x 512, 256)
+    floats, 134 MB) come back as fresh pages the kernel must fault in and zero: that made the
+    encoder's forward+backward 1.5x slower on this 2-core VM (docs/training.md). True when set.
+    """
+    if not sys.platform.startswith("linux"):
+        return False
+    try:
+        libc = ctypes.CDLL(ctypes.util.find_library("c") or "libc.so.6")
+        mallopt = libc.mallopt
+    except (OSError, AttributeError):  # musl or another libc without mallopt
+        return False
+    values = {_M_TRIM_THRESHOLD: 1 << 30, _M_MMAP_MAX: 0} if on else _GLIBC_DEFAULTS
+    return all(mallopt(param, value) == 1 for param, value in values.items())
 
 
 def policy_config_for_dataset(fields: dict, shapes: dict) -> PolicyConfig:

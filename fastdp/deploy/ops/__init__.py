@@ -28,10 +28,12 @@ from fastdp.errors import FastDPError
 DOMAIN = "ai.fastdp"
 OP_TYPE = "MambaInner"
 SOURCE = Path(__file__).with_name("fastdp_ops.c")
-# -fno-trapping-math lets gcc vectorize the branch-free exp/log; -march=native because the library
+# -fno-trapping-math lets gcc vectorize the branch-free exp/log; -fopenmp-simd its `omp simd`
+# reductions (no OpenMP runtime); -march=native because the library
 # is built on the machine that runs it; on x86, full-width AVX-512 where the CPU has it
 CFLAGS = (
-    "-O3", "-march=native", "-fno-math-errno", "-fno-trapping-math", "-fPIC", "-shared",
+    "-O3", "-march=native", "-fno-math-errno", "-fno-trapping-math", "-fopenmp-simd", "-fPIC",
+    "-shared",
     *(("-mprefer-vector-width=512",) if platform.machine() in ("x86_64", "AMD64") else ()),
 )  # fmt: skip
 
