@@ -22,147 +22,27 @@ workers when --workers > 1), after the first calls. Smoothness: docs/evaluation.
 from __future__ import annotations
 
 import argparse
-import dataclasses
 import json
-import os
-import platform
-import re
-import subprocess
 import sys
-import time
-import zlib
 from pathlib import Path
+
+from fastdp.bench.cells import evaluate_setting, machine, recipe
+from fastdp.bench.plots import plot_success_vs_steps
+from fastdp.bench.settings import Setting, parse_setting, setting_fields
+from fastdp.bench.store import commit as commit_paths
+from fastdp.errors import FastDPError
 
 DEFAULT_SETTINGS = (
     "cold-10 cold-5 cold-3 cold-2 cold-1 warm-history-5 warm-history-3 warm-history-2 "
     "warm-history-1 warm-plan-5 warm-plan-3 warm-plan-2 warm-plan-1 warm-random-5"
 ).split()
-SETTING = re.compile(r"^(?:cold-(\d+)|warm-(history|plan|random)-(\d+)(?:@([0-9.]+))?)$")
-
-
-@dataclasses.dataclass(frozen=True)
-class Setting:
-    name: str
-    warm: bool
-    steps: int
-    prior: str = "history"  # history | plan | random
-    start: str = "matched"  # or a schedule fraction
-
-    @property
-    def control(self) -> str:
-        """The setting this one is paired with in the tables."""
-        return f"cold-{self.steps}" if self.warm else "cold-10"
-
-
-def parse_setting(name: str) -> Setting:
-    match = SETTING.match(name)
-    if not match:
-        sys.exit(f"unknown setting {name!r}: use cold-N, warm-history|plan|random-N[@fraction]")
-    cold_steps, prior, warm_steps, start = match.groups()
-    if cold_steps:
-        return Setting(name, False, int(cold_steps))
-    return Setting(name, True, int(warm_steps), prior, start or "matched")
-
-
-class RandomPrior:
-    """The runner callable with every prior replaced by one drawn uniformly in the action range.
-
-    The draw is seeded by the chunk's noise, so it is the same for any number of workers."""
-
-    def __init__(self, runner, low, high):
-        self.runner, self.low, self.high = runner, low, high
-
-    def __getattr__(self, name):
-        return getattr(self.runner, name)
-
-    def __call__(self, obs, prior=None, noise=None, prior_mask=None):
-        import numpy as np
-
-        if prior is not None:
-            prior = np.stack([
-                np.random.default_rng(zlib.crc32(row.tobytes())).uniform(
-                    self.low, self.high, row.shape
-                )
-                for row in noise
-            ]).astype(np.float32)  # fmt: skip
-        return self.runner(obs, prior, noise, prior_mask=prior_mask)
-
-
-def chunk_policy(policy, setting: Setting, device: str):
-    """The runner callable for one setting (the policy rebuilt when the start point changes)."""
-    from fastdp.policy import FastDPPolicy, TorchChunkPolicy
-
-    if setting.warm and setting.start != policy.config.warmup_start:
-        config = dataclasses.replace(policy.config, warmup_start=setting.start)
-        rebuilt = FastDPPolicy(config, policy.normalizer)
-        rebuilt.load_state_dict(policy.state_dict())
-        policy = rebuilt.to(device).eval()
-    if not setting.warm:
-        return TorchChunkPolicy(policy, device=device, warmup=False, num_steps=setting.steps)
-    runner = TorchChunkPolicy(policy, device=device, warmup=True, warmup_steps=setting.steps)
-    if setting.prior == "random":
-        low, high = policy.normalizer.stats("action")
-        return RandomPrior(runner, low, high)
-    runner.warmup_prior = setting.prior  # the runner builds the prior; the network is unchanged
-    return runner
-
-
-def machine() -> str:
-    cpu = platform.processor() or platform.machine()
-    try:
-        for line in Path("/proc/cpuinfo").read_text().splitlines():
-            if line.startswith("model name"):
-                cpu = line.split(":", 1)[1].strip()
-                break
-    except OSError:
-        pass
-    return f"{cpu}, {os.cpu_count()} logical CPUs"
-
-
-def recipe(run: Path) -> dict:
-    """How the run was trained: its train config, epochs/steps/minutes done, dataset episodes."""
-    from fastdp.policy import read_run_config
-
-    config = read_run_config(run)
-    summary_path = run / "summary.json"
-    summary = json.loads(summary_path.read_text()) if summary_path.is_file() else {}
-    keep = ("epochs", "steps", "time_s", "samples_per_s", "stopped")
-    return {
-        "train": config.get("train"),
-        "dataset": config.get("dataset"),
-        "trained": {k: summary.get(k) for k in keep},
-    }
 
 
 def run_cell(policy, setting: Setting, task: str, env_kwargs: dict, args) -> dict:
-    from fastdp.rollout.evaluate import evaluate
-
-    started = time.perf_counter()
-    result = evaluate(
-        chunk_policy(policy, setting, args.device), task, episodes=args.episodes, seed=args.seed,
-        workers=args.workers, env_kwargs=env_kwargs, progress=False,
+    return evaluate_setting(
+        policy, setting, task, episodes=args.episodes, seed=args.seed, workers=args.workers,
+        env_kwargs=env_kwargs, device=args.device,
     )  # fmt: skip
-    lat = result["latency_ms"]
-    return {
-        "task": task,
-        "setting": setting.name,
-        "protocol": "final",
-        "episodes": result["episodes"],
-        "successes": result["n_success"],
-        "success_rate": result["success_rate"],
-        "ci95": result["ci95"],
-        "latency_p50_ms": lat["p50"],
-        "latency_p95_ms": lat["p95"],
-        "latency_warm_p50_ms": lat["warm"]["p50"],
-        "smoothness": result["smoothness"],
-        "mean_steps_to_success": result["mean_steps_to_success"],
-        "n_errors": result["n_errors"],
-        "outcomes": [e["success"] for e in result["per_episode"]],
-        "seed": args.seed,
-        "workers": result["workers"],
-        "wall_s": time.perf_counter() - started,
-        **dataclasses.asdict(setting),
-    }
 
 
 def _key(cell: dict) -> tuple:
@@ -204,7 +84,7 @@ def render_tables(cells: list[dict]) -> str:
             "|---|---|---|---|---|---|---|---|",
         ]
         for c in rows:
-            control = by_name.get(Setting(**_setting_fields(c)).control)
+            control = by_name.get(Setting(**setting_fields(c)).control)
             delta = p = "–"
             if (
                 control is not None
@@ -225,66 +105,19 @@ def render_tables(cells: list[dict]) -> str:
     return "\n".join(lines) + "\n"
 
 
-def _setting_fields(cell: dict) -> dict:
-    return {f.name: cell[f.name] for f in dataclasses.fields(Setting)}
-
-
 def _fmt(value, spec: str) -> str:
     return "–" if value is None else format(value, spec)
 
 
 def write_plot(cells: list[dict], path: Path) -> None:
     """Success vs DDIM steps per run: cold and each prior as lines, Wilson CIs as bars."""
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
-    runs = list(dict.fromkeys(c["run"] for c in cells))
-    fig, axes = plt.subplots(1, len(runs), figsize=(5 * len(runs), 4), squeeze=False)
-    for ax, run in zip(axes[0], runs, strict=True):
-        rows = [c for c in cells if c["run"] == run and c["start"] == "matched"]
-        for label in ("cold", "history", "plan", "random"):
-            line = sorted(
-                (c for c in rows if (c["prior"] if c["warm"] else "cold") == label),
-                key=lambda c: c["steps"],
-            )
-            if not line:
-                continue
-            x = [c["steps"] for c in line]
-            y = [c["success_rate"] for c in line]
-            err = [
-                [max(0.0, c["success_rate"] - c["ci95"][0]) for c in line],
-                [max(0.0, c["ci95"][1] - c["success_rate"]) for c in line],
-            ]
-            ax.errorbar(
-                x,
-                y,
-                yerr=err,
-                marker="o",
-                capsize=3,
-                label=label if label == "cold" else f"warm {label}",
-            )
-        ax.set_title(f"{rows[0]['task'] if rows else run}", fontsize=10)
-        ax.set_xlabel("DDIM steps per chunk")
-        ax.set_ylabel("success rate (95% Wilson CI)")
-        ax.set_ylim(-0.05, 1.05)
-        ax.grid(alpha=0.3)
-        ax.legend(fontsize=8)
-    fig.tight_layout()
-    fig.savefig(path, dpi=110)
-    plt.close(fig)
+    tasks = {c["run"]: c["task"] for c in cells}
+    plot_success_vs_steps(cells, path, group=lambda c: c["run"], title=lambda run: tasks[run])
 
 
 def commit(out: Path, message: str) -> None:
     """git add + commit OUT (a long matrix keeps its finished cells across sessions)."""
-    try:
-        subprocess.run(["git", "add", str(out)], check=True, capture_output=True)
-        subprocess.run(
-            ["git", "commit", "-qm", message, "--", str(out)], check=True, capture_output=True
-        )
-    except (OSError, subprocess.CalledProcessError) as exc:
-        print(f"warning: could not commit {out}: {exc}", file=sys.stderr)
+    commit_paths([out], message)
 
 
 def main() -> None:
@@ -299,7 +132,10 @@ def main() -> None:
     parser.add_argument("--out", default="benchmarks/results/warmup")
     parser.add_argument("--commit", action="store_true", help="git commit OUT after every cell")
     args = parser.parse_args()
-    settings = [parse_setting(name) for name in args.settings]
+    try:
+        settings = [parse_setting(name) for name in args.settings]
+    except FastDPError as exc:
+        sys.exit(str(exc))
 
     import torch
 

@@ -23,6 +23,7 @@ ALLOWED = {
     "training": {"envs", "data", "policy", "rollout"},
     "export": {"data", "policy", "deploy"},
     "viz": {"data", "rollout"},  # Rerun recordings of datasets and rollouts
+    "bench": {"envs", "data", "sources", "policy", "rollout", "training"},  # fastdp bench
 }
 SHARED = {"errors", "geometry", "progress"}
 MAX_FILE_LINES = 450

@@ -21,7 +21,17 @@ app = typer.Typer(
 )
 
 # Each module defines `register(app)`; the order is the order in `fastdp --help`.
-_COMMAND_MODULES = ["tasks", "collect", "data", "importer", "train", "info", "eval", "export"]
+_COMMAND_MODULES = [
+    "tasks",
+    "collect",
+    "data",
+    "importer",
+    "train",
+    "info",
+    "eval",
+    "export",
+    "bench",
+]
 
 
 def _version(value: bool) -> None:

@@ -1,0 +1,125 @@
+"""One cell's numbers: a setting evaluated closed loop on a trained run (`evaluate_setting`), the
+top-5 score of a run's evaluations during training (`top5_cell`), and what every cell records
+about how the run was trained (`recipe`) and where (`machine`)."""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import os
+import platform
+import time
+from pathlib import Path
+
+from fastdp.bench.settings import Setting, chunk_policy, training_setting
+from fastdp.rollout.stats import wilson_interval
+
+TOP5 = 5  # DP3's protocol: the mean of the best five evaluations during training
+
+
+def evaluate_setting(
+    policy,
+    setting: Setting,
+    task: str,
+    episodes: int,
+    seed: int,
+    workers: int,
+    env_kwargs: dict,
+    device: str = "cpu",
+    max_episode_steps: int | None = None,
+) -> dict:
+    """`episodes` closed-loop episodes of `setting` (env seeds seed..seed+episodes-1, the same
+    noise streams for every setting); the `final` protocol's cell fields."""
+    from fastdp.rollout.evaluate import evaluate
+
+    started = time.perf_counter()
+    result = evaluate(
+        chunk_policy(policy, setting, device), task, episodes=episodes, seed=seed,
+        workers=workers, env_kwargs=env_kwargs, max_episode_steps=max_episode_steps,
+        progress=False,
+    )  # fmt: skip
+    lat = result["latency_ms"]
+    return {
+        "task": task,
+        "setting": setting.name,
+        "protocol": "final",
+        "episodes": result["episodes"],
+        "successes": result["n_success"],
+        "success_rate": result["success_rate"],
+        "ci95": result["ci95"],
+        "latency_p50_ms": lat["p50"],
+        "latency_p95_ms": lat["p95"],
+        "latency_warm_p50_ms": lat["warm"]["p50"],
+        "smoothness": result["smoothness"],
+        "mean_steps_to_success": result["mean_steps_to_success"],
+        "n_errors": result["n_errors"],
+        "outcomes": [e["success"] for e in result["per_episode"]],
+        "seed": seed,
+        "workers": result["workers"],
+        "wall_s": time.perf_counter() - started,
+        **dataclasses.asdict(setting),
+    }
+
+
+def top5_cell(run: Path) -> dict:
+    """DP3's score of a trained run: the best five of its evaluations during training, pooled.
+
+    `successes` / `episodes` count the episodes of those five evaluations, so `success_rate` is
+    their mean; `ci95` is the Wilson interval of the pooled count (optimistic: the five were
+    picked as the best). `evaluations` lists every evaluation (epoch, success rate).
+    """
+    from fastdp.training.loop import protocol_score
+    from fastdp.training.run_io import read_metrics
+
+    config = json.loads((run / "config.json").read_text())
+    per_eval = int(config["train"]["eval_episodes"])
+    evals = [
+        {"epoch": r["epoch"], "success_rate": r["success_rate"]}
+        for r in read_metrics(run / "metrics.jsonl")
+        if r.get("success_rate") is not None
+    ]
+    if not evals:
+        raise RuntimeError(f"{run} recorded no evaluations during training (eval_every 0?)")
+    best = sorted((e["success_rate"] for e in evals), reverse=True)[:TOP5]
+    successes = int(round(sum(rate * per_eval for rate in best)))
+    episodes = per_eval * len(best)
+    return {
+        "setting": training_setting(config["policy"]),
+        "protocol": "top5",
+        "episodes": episodes,
+        "successes": successes,
+        "success_rate": protocol_score([e["success_rate"] for e in evals]),
+        "ci95": list(wilson_interval(successes, episodes)),
+        "latency_p50_ms": None,
+        "evaluations": evals,
+        "eval_episodes": per_eval,
+        "eval_seed": int(config["train"]["eval_seed"]),
+    }
+
+
+def recipe(run: Path) -> dict:
+    """How the run was trained: its train config, epochs/steps/minutes done, dataset episodes."""
+    from fastdp.policy import read_run_config
+
+    config = read_run_config(run)
+    summary_path = run / "summary.json"
+    summary = json.loads(summary_path.read_text()) if summary_path.is_file() else {}
+    keep = ("epochs", "steps", "time_s", "samples_per_s", "stopped")
+    return {
+        "train": config.get("train"),
+        "dataset": config.get("dataset"),
+        "trained": {k: summary.get(k) for k in keep},
+    }
+
+
+def machine() -> str:
+    """The CPU model and logical CPU count (a note beside every absolute time)."""
+    cpu = platform.processor() or platform.machine()
+    try:
+        for line in Path("/proc/cpuinfo").read_text().splitlines():
+            if line.startswith("model name"):
+                cpu = line.split(":", 1)[1].strip()
+                break
+    except OSError:
+        pass
+    return f"{cpu}, {os.cpu_count()} logical CPUs"

@@ -1,0 +1,120 @@
+"""Inference settings: the `cold-N` / `warm-<prior>-N[@F]` grammar and each one's runner callable.
+
+    cold-N                 pure noise, N DDIM steps
+    warm-<prior>-N         from the prior chunk (history | plan), N steps from the matched timestep
+    warm-<prior>-N@F       the same from schedule fraction F (e.g. warm-history-5@0.3)
+    warm-random-N          control: a prior drawn uniformly in the action range, N steps
+
+Every setting of a run plays the same episodes with the same noise streams, so two settings
+differ only in how each chunk's denoising starts. Each warm-<prior>-N is paired with cold-N,
+each cold-N with cold-10.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import re
+import zlib
+
+import numpy as np
+
+from fastdp.errors import FastDPError
+
+SETTING = re.compile(r"^(?:cold-(\d+)|warm-(history|plan|random)-(\d+)(?:@([0-9.]+))?)$")
+SETTING_HELP = "cold-N or warm-history|plan|random-N[@fraction]"
+
+
+@dataclasses.dataclass(frozen=True)
+class Setting:
+    name: str
+    warm: bool
+    steps: int
+    prior: str = "history"  # history | plan | random
+    start: str = "matched"  # or a schedule fraction
+
+    @property
+    def control(self) -> str:
+        """The setting this one is paired with in the tables."""
+        return f"cold-{self.steps}" if self.warm else "cold-10"
+
+    @property
+    def family(self) -> str:
+        """`cold` or the prior's name: one line per family in the success-vs-steps plot."""
+        return self.prior if self.warm else "cold"
+
+
+def parse_setting(name: str) -> Setting:
+    """The Setting a name describes; FastDPError (one line) for a name outside the grammar."""
+    match = SETTING.match(str(name))
+    if not match:
+        raise FastDPError(f"unknown setting {name!r}: use {SETTING_HELP}")
+    cold_steps, prior, warm_steps, start = match.groups()
+    steps = int(cold_steps or warm_steps)
+    if steps < 1:
+        raise FastDPError(f"setting {name!r}: at least 1 DDIM step")
+    if start is not None and not 0.0 < float(start) <= 1.0:
+        raise FastDPError(f"setting {name!r}: the start fraction must be in (0, 1]")
+    if cold_steps:
+        return Setting(name, False, steps)
+    return Setting(name, True, steps, prior, start or "matched")
+
+
+def setting_fields(cell: dict) -> dict:
+    """The Setting fields a cell stores beside its results."""
+    return {f.name: cell[f.name] for f in dataclasses.fields(Setting)}
+
+
+def training_setting(policy_config: dict) -> str:
+    """The setting the evaluations during training used: the policy config's own inference."""
+    if policy_config.get("warmup", True):
+        prior = policy_config.get("warmup_prior", "history")
+        start = policy_config.get("warmup_start", "matched")
+        name = f"warm-{prior}-{policy_config.get('warmup_steps', 5)}"
+        return name if start == "matched" else f"{name}@{start}"
+    return f"cold-{policy_config.get('num_inference_steps', 10)}"
+
+
+class RandomPrior:
+    """The runner callable with every prior replaced by one drawn uniformly in the action range.
+
+    The draw is seeded by the chunk's noise, so it is the same for any number of workers."""
+
+    def __init__(self, runner, low, high):
+        self.runner, self.low, self.high = runner, low, high
+
+    def __getattr__(self, name):
+        return getattr(self.runner, name)
+
+    def __call__(self, obs, prior=None, noise=None, prior_mask=None):
+        if prior is not None:
+            prior = random_prior(noise, self.low, self.high)
+        return self.runner(obs, prior, noise, prior_mask=prior_mask)
+
+
+def random_prior(noise: np.ndarray, low, high) -> np.ndarray:
+    """(B, T_p, A) uniform in [low, high], each row seeded by its own noise row."""
+    return np.stack([
+        np.random.default_rng(zlib.crc32(row.tobytes())).uniform(
+            low, high, row.shape
+        )
+        for row in noise
+    ]).astype(np.float32)  # fmt: skip
+
+
+def chunk_policy(policy, setting: Setting, device: str):
+    """The runner callable for one setting (the policy rebuilt when the start point changes)."""
+    from fastdp.policy import FastDPPolicy, TorchChunkPolicy
+
+    if setting.warm and setting.start != policy.config.warmup_start:
+        config = dataclasses.replace(policy.config, warmup_start=setting.start)
+        rebuilt = FastDPPolicy(config, policy.normalizer)
+        rebuilt.load_state_dict(policy.state_dict())
+        policy = rebuilt.to(device).eval()
+    if not setting.warm:
+        return TorchChunkPolicy(policy, device=device, warmup=False, num_steps=setting.steps)
+    runner = TorchChunkPolicy(policy, device=device, warmup=True, warmup_steps=setting.steps)
+    if setting.prior == "random":
+        low, high = policy.normalizer.stats("action")
+        return RandomPrior(runner, low, high)
+    runner.warmup_prior = setting.prior  # the runner builds the prior; the network is unchanged
+    return runner

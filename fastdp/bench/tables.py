@@ -1,0 +1,193 @@
+"""tables.md: the shapes of the paper's Tables 4, 5 and 6 with its numbers beside ours, the
+paired comparison of every run's settings, the open-loop probe and the failed cells."""
+
+from __future__ import annotations
+
+from collections.abc import Iterable
+
+from fastdp.bench import paper
+from fastdp.bench.stats import fewest_steps_within_ci, mean_std, paired, pooled_pair
+
+
+def _ok(cells: Iterable[dict]) -> list[dict]:
+    return [c for c in cells if not c.get("error")]
+
+
+def _select(cells, **match) -> list[dict]:
+    return [c for c in cells if all(c.get(k) == v for k, v in match.items())]
+
+
+def _pct(cells: list[dict]) -> str:
+    stats = mean_std([c["success_rate"] for c in cells])
+    if stats is None:
+        return "–"
+    mean, std, n = stats
+    return f"{100 * mean:.0f} ± {100 * std:.0f} (n={n})"
+
+
+def _paper(value) -> str:
+    return "–" if value is None else f"{value[0]} ± {value[1]}"
+
+
+def _ms(cells: list[dict]) -> str:
+    values = [c["latency_p50_ms"] for c in cells if c.get("latency_p50_ms") is not None]
+    return f"{sum(values) / len(values):.1f}" if values else "–"
+
+
+def _p(pair: dict | None) -> tuple[str, str]:
+    if pair is None:
+        return "–", "–"
+    return f"{pair['delta']:+.0%}", f"{pair['p_value']:.2g}"
+
+
+def _groups(cells: list[dict]) -> list[tuple[str, str]]:
+    """(task, variant) in the order the cells first name them."""
+    return list(dict.fromkeys((c["task"], c["variant"]) for c in cells))
+
+
+def render_tables(cells: list[dict], name: str = "bench", header: dict | None = None) -> str:
+    ok = _ok(cells)
+    lines = [
+        f"# fastdp bench: {name}",
+        "",
+        "Made by `fastdp bench`. Ours: mean ± std over training seeds (n) of each seed's success",
+        "rate; `final`: the final EMA checkpoint over the cell's episodes (env seeds from",
+        "eval_seed, the same episodes and noise for every setting); `top5`: mean of the best five",
+        "20-episode evaluations during training (DP3's protocol, the paper's numbers). Paper: 3",
+        "seeds, top5, on a GPU. Δ and p: paired on the same episodes (all seeds pooled), exact",
+        "McNemar. Latency: policy call p50 per chunk on the machine below.",
+        "",
+        f"Machine: {(header or {}).get('machine', '–')}.",
+    ]
+    lines += _runs(ok) + _table4(ok) + _table5(ok) + _table6(ok) + _pairs(ok) + _probe(ok)
+    lines += _failures(cells)
+    return "\n".join(lines) + "\n"
+
+
+def _runs(cells) -> list[str]:
+    lines = ["", "## Runs", "", "| run | backbone | T_p | epochs | steps | train min | stopped |",
+             "|---|---|---|---|---|---|---|"]  # fmt: skip
+    for run in dict.fromkeys(c["run"] for c in cells if "recipe" in c):
+        cell = next(c for c in cells if c["run"] == run and "recipe" in c)
+        trained = cell["recipe"]["trained"]
+        minutes = (trained.get("time_s") or 0) / 60
+        lines.append(f"| {run} | {cell['backbone']} | {cell.get('horizon')} | "
+                     f"{trained.get('epochs')} | {trained.get('steps')} | {minutes:.1f} | "
+                     f"{trained.get('stopped') or '–'} |")  # fmt: skip
+    return lines
+
+
+def _table4(cells) -> list[str]:
+    lines = ["", "## Table 4 shape: success (%), T_p = 8", "",
+             "| task | variant | setting | paper | ours top5 | ours final | episodes | p50 ms |",
+             "|---|---|---|---|---|---|---|---|"]  # fmt: skip
+    for task, variant in _groups(cells):
+        rows = _select(cells, task=task, variant=variant, horizon=8)
+        for setting in ("cold-10", "warm-history-5"):
+            chosen = _select(rows, setting=setting)
+            if not chosen:
+                continue
+            column = paper.table4_column(chosen[0]["backbone"], setting)
+            value = paper.TABLE4.get(task, {}).get(column) if column else None
+            final = _select(chosen, protocol="final")
+            lines.append(
+                f"| {task} | {variant} | {setting} | {_paper(value)} | "
+                f"{_pct(_select(chosen, protocol='top5'))} | {_pct(final)} | "
+                f"{final[0]['episodes'] if final else '–'} | {_ms(final)} |"
+            )
+    return lines
+
+
+def _table5(cells) -> list[str]:
+    lines = ["", "## Table 5 shape: success (%) by DDIM steps, warm-up (history prior) vs cold",
+             "", "| task | variant | steps | paper w/ warm-up | ours warm-history-N | ours cold-N |"
+             " Δ warm − cold | McNemar p |", "|---|---|---|---|---|---|---|---|"]  # fmt: skip
+    for task, variant in _groups(cells):
+        rows = _select(cells, task=task, variant=variant, protocol="final", backbone="mamba")
+        for steps in (3, 5, 10):
+            warm = _select(rows, setting=f"warm-history-{steps}")
+            cold = _select(rows, setting=f"cold-{steps}")
+            if not warm and not cold:
+                continue
+            delta, p = _p(pooled_pair(warm, cold))
+            value = paper.TABLE5.get(task, {}).get(steps)
+            lines.append(f"| {task} | {variant} | {steps} | {_paper(value)} | {_pct(warm)} | "
+                         f"{_pct(cold)} | {delta} | {p} |")  # fmt: skip
+    return lines
+
+
+def _table6(cells) -> list[str]:
+    lines = ["", "## Table 6 shape: success (%) by horizon, cold-10 (FastDP w/o warm-up)", "",
+             "| task | variant | T_p | paper | ours top5 | ours final |",
+             "|---|---|---|---|---|---|"]  # fmt: skip
+    for task, variant in _groups(cells):
+        rows = _select(cells, task=task, variant=variant, backbone="mamba", setting="cold-10")
+        if not rows:
+            continue
+        horizon = rows[0]["horizon"]
+        value = paper.TABLE6.get(task, {}).get(horizon)
+        lines.append(f"| {task} | {variant} | {horizon} | {_paper(value)} | "
+                     f"{_pct(_select(rows, protocol='top5'))} | "
+                     f"{_pct(_select(rows, protocol='final'))} |")  # fmt: skip
+    return lines
+
+
+def _pairs(cells) -> list[str]:
+    lines = ["", "## Every run: settings against their controls (final protocol)"]
+    final = _select(cells, protocol="final")
+    for run in dict.fromkeys(c["run"] for c in final):
+        rows = _select(final, run=run)
+        by_name = {c["setting"]: c for c in rows}
+        fewest = fewest_steps_within_ci(rows)
+        lines += ["", f"### {run}", ""]
+        if fewest:
+            text = ", ".join(f"{k} {'–' if v is None else v}" for k, v in fewest.items())
+            lines += [f"Fewest DDIM steps within cold-10's 95% CI: {text}.", ""]
+        lines += ["| setting | success | 95% CI | Δ vs control | McNemar p | p50 ms |",
+                  "|---|---|---|---|---|---|"]  # fmt: skip
+        for c in rows:
+            control = by_name.get(c.get("control") or _control(c))
+            pair = paired(c, control) if control is not None and control is not c else None
+            delta, p = _p(pair)
+            if pair is not None:
+                delta = f"{delta} vs {control['setting']}"
+            lines.append(f"| {c['setting']} | {c['successes']}/{c['episodes']} | "
+                         f"{c['ci95'][0]:.0%}–{c['ci95'][1]:.0%} | {delta} | {p} | "
+                         f"{_ms([c])} |")  # fmt: skip
+    return lines
+
+
+def _control(cell: dict) -> str:
+    return f"cold-{cell['steps']}" if cell["warm"] else "cold-10"
+
+
+def _probe(cells) -> list[str]:
+    rows = _select(cells, protocol="probe")
+    if not rows:
+        return []
+    lines = ["", "## Open-loop probe (held-out demonstrations, normalized actions)", "",
+             "| run | setting | windows | mse | mse executed | prior mse | prior shift |",
+             "|---|---|---|---|---|---|---|"]  # fmt: skip
+    for c in rows:
+        lines.append(f"| {c['run']} | {c['setting']} | {c.get('windows')} | {c['mse']:.4f} | "
+                     f"{c['mse_executed']:.4f} | {c['prior_mse']:.4f} | "
+                     f"{c['prior_shift']:.4f} |")  # fmt: skip
+    return lines
+
+
+def _failures(cells) -> list[str]:
+    rows = [c for c in cells if c.get("error")]
+    if not rows:
+        return []
+    lines = [
+        "",
+        "## Failed cells (rerun the bench to retry them)",
+        "",
+        "| task | variant | seed | setting | protocol | error |",
+        "|---|---|---|---|---|---|",
+    ]
+    for c in rows:
+        error = str(c["error"]).replace("|", "/").replace("\n", " ")[:300]
+        lines.append(f"| {c['task']} | {c['variant']} | {c['seed']} | {c['setting']} | "
+                     f"{c['protocol']} | {error} |")  # fmt: skip
+    return lines

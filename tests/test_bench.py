@@ -1,0 +1,352 @@
+"""`fastdp bench`: the spec and its errors, the aggregation math against hand computations, a
+tiny bench end to end (bench.json, tables.md, plots, a failed cell recorded, resume), the local
+process pool and the Ray backend."""
+
+from __future__ import annotations
+
+import json
+import math
+from pathlib import Path
+
+import pytest
+from helpers import run_cli
+
+from fastdp.bench import stats
+from fastdp.bench.cells import top5_cell
+from fastdp.bench.runner import run_bench
+from fastdp.bench.settings import parse_setting, training_setting
+from fastdp.bench.spec import load_spec, preset_names
+from fastdp.errors import FastDPError
+from fastdp.rollout.stats import mcnemar_exact
+
+# A tiny model, two 30-step demos, one epoch, 2-episode evaluations of 20 steps: the machinery,
+# not a result. The "broken" variant cannot be built (a 3-level UNet needs T_p divisible by 4):
+# its training fails, and the bench must record that and go on.
+TINY_SPEC = """
+name = "tiny"
+tasks = ["metaworld/drawer-close"]
+seeds = [0]
+settings = ["cold-2", "warm-history-2", "warm-plan-1"]
+protocols = ["top5", "final", "probe"]
+[data]
+episodes = 2
+num_points = 64
+max_episode_steps = 30
+keep_failures = true
+[budget]
+epochs = 1
+[train]
+batch_size = 16
+eval_every = 1
+eval_episodes = 1
+checkpoint_every = 1
+threads = 1
+lr_warmup_steps = 1
+[eval]
+episodes = 2
+episodes_per_setting = { "warm-plan-1" = 3 }
+max_episode_steps = 20
+[probe]
+episodes = 1
+windows = 8
+[[variants]]
+name = "tiny"
+horizon = 8
+[variants.policy]
+n_layers = 1
+hidden_dim = 32
+diffusion_step_embed_dim = 32
+encoder_channels = [16, 32]
+encoder_out_dim = 16
+state_mlp_dims = [16, 16]
+d_state = 4
+[[variants]]
+name = "broken"
+backbone = "unet"
+horizon = 6
+settings = ["cold-2"]
+"""
+CELL_FIELDS = {"task", "backbone", "seed", "setting", "protocol", "episodes", "successes", "ci95",
+               "latency_p50_ms", "variant", "config", "budget", "recipe", "key"}  # fmt: skip
+
+
+# --------------------------------------------------------------------------- the math
+
+
+def test_mean_std_is_the_population_std_over_seeds():
+    assert stats.mean_std([0.8, 0.9]) == pytest.approx((0.85, 0.05, 2))
+    assert stats.mean_std([1.0]) == (1.0, 0.0, 1)
+    assert stats.mean_std([]) is None
+
+
+def test_top5_pools_the_best_five_evaluations(tmp_path):
+    run = tmp_path / "run"
+    run.mkdir()
+    config = {"policy": {"warmup": True, "warmup_steps": 5}, "train": {"eval_episodes": 20,
+              "eval_seed": 100000}}  # fmt: skip
+    (run / "config.json").write_text(json.dumps(config))
+    rates = [0.0, 0.5, 0.7, 0.9, 0.95, 0.95, 1.0]
+    lines = [{"epoch": e, "loss": 1.0} for e in range(1, 15)]
+    lines += [{"epoch": 2 * i + 2, "loss": 1.0, "success_rate": r} for i, r in enumerate(rates)]
+    (run / "metrics.jsonl").write_text("".join(json.dumps(x) + "\n" for x in lines))
+    cell = top5_cell(run)
+    # best five: 1.0, .95, .95, .9, .7 -> mean .9; 20 + 19 + 19 + 18 + 14 = 90 of 100 episodes
+    assert cell["success_rate"] == pytest.approx(0.9)
+    assert (cell["successes"], cell["episodes"]) == (90, 100)
+    assert cell["setting"] == "warm-history-5" and len(cell["evaluations"]) == 7
+    # Wilson 95% for 90/100 by hand: center (0.9 + z²/200) / (1 + z²/100), half-width
+    # z sqrt(0.9 * 0.1 / 100 + z²/40000) / (1 + z²/100)
+    z2 = 1.959963984540054**2
+    center = (0.9 + z2 / 200) / (1 + z2 / 100)
+    half = math.sqrt(z2) * math.sqrt(0.0009 + z2 / 40000) / (1 + z2 / 100)
+    assert cell["ci95"] == pytest.approx([center - half, center + half])
+    assert cell["ci95"] == pytest.approx([0.8256, 0.9448], abs=1e-4)
+
+
+def test_mcnemar_and_the_pooled_pair_by_hand():
+    first = [True, True, True, True, False, False]
+    second = [False, False, False, True, False, True]
+    # discordant 3 vs 1: p = 2 * P(Bin(4, 1/2) <= 1) = 2 * 5/16
+    assert mcnemar_exact(first, second)["p_value"] == pytest.approx(10 / 16)
+    pair = stats.paired({"outcomes": first}, {"outcomes": second})
+    assert pair["delta"] == pytest.approx(2 / 6)
+    cells = [{"seed": 0, "outcomes": first}, {"seed": 1, "outcomes": [True, True]}]
+    controls = [{"seed": 0, "outcomes": second}, {"seed": 1, "outcomes": [False, False]}]
+    pooled = stats.pooled_pair(cells, controls)
+    # 8 pairs: 5 first-only, 1 second-only -> 2 * (1 + 6) / 64
+    assert pooled["n"] == 8 and pooled["p_value"] == pytest.approx(14 / 64)
+    assert pooled["delta"] == pytest.approx((6 - 2) / 8)
+
+
+def test_fewest_steps_within_cold10_ci():
+    def cell(name, rate):
+        s = parse_setting(name)
+        return {"setting": name, "success_rate": rate, "ci95": [rate - 0.1, rate + 0.1],
+                "warm": s.warm, "steps": s.steps, "prior": s.prior, "start": s.start}  # fmt: skip
+
+    cells = [cell("cold-10", 0.9), cell("cold-5", 0.85), cell("cold-3", 0.5),
+             cell("warm-history-5", 0.9), cell("warm-history-3", 0.8)]  # fmt: skip
+    assert stats.fewest_steps_within_ci(cells) == {"cold": 5, "history": 3}
+
+
+def test_setting_grammar_and_training_setting():
+    warm = parse_setting("warm-plan-3@0.4")
+    assert (warm.warm, warm.steps, warm.prior, warm.start, warm.control) == (
+        True, 3, "plan", "0.4", "cold-3")  # fmt: skip
+    assert parse_setting("cold-5").control == "cold-10"
+    with pytest.raises(FastDPError, match="unknown setting 'warm-5'"):
+        parse_setting("warm-5")
+    assert training_setting({"warmup": True, "warmup_steps": 5}) == "warm-history-5"
+    assert training_setting({"warmup": False, "num_inference_steps": 10}) == "cold-10"
+
+
+# --------------------------------------------------------------------------- the spec
+
+
+def test_presets_load_and_say_what_the_issue_asks():
+    assert {"smoke", "paper-metaworld", "paper-horizon"} <= set(preset_names())
+    spec = load_spec(preset="paper-metaworld")
+    assert spec.tasks == ("metaworld/assembly", "metaworld/disassemble", "metaworld/stick-push")
+    fastdp, unet = spec.variants
+    assert spec.seeds_of(fastdp) == (0, 1) and spec.seeds_of(unet) == (0,)
+    assert unet.policy_fields()["unet_down_dims"] == [184, 368, 736]
+    assert spec.eval.episodes_for("cold-10") == 100 and spec.eval.episodes_for("cold-3") == 50
+    assert spec.train_config(fastdp, 1).max_minutes == spec.train_config(unet, 0).max_minutes
+    horizons = [v.policy["horizon"] for v in load_spec(preset="paper-horizon").variants]
+    assert horizons == [8, 16, 32]
+    smoke = load_spec(preset="smoke", overrides=["eval.episodes=3", "budget.epochs=1"])
+    assert (smoke.eval.episodes, smoke.budget.epochs) == (3, 1)
+
+
+@pytest.mark.parametrize(
+    ("text", "message"),
+    [
+        ('tasks = ["metaworld/drawer-close"]\nbogus = 1', "unknown key 'bogus'"),
+        ('tasks = ["metaworld/drawer-clos"]', "drawer-close"),
+        ('tasks = ["metaworld/reach"]\nsettings = ["warm-9"]', "unknown setting 'warm-9'"),
+        ('tasks = ["metaworld/reach"]\n[eval]\nepisode = 3', "unknown key 'episode' in"),
+        (
+            'tasks = ["metaworld/reach"]\n[[variants]]\nname = "a"\npolicy = {horizn = 8}',
+            "unknown policy key 'horizn'",
+        ),  # fmt: skip
+        ('tasks = ["metaworld/reach"]\n[train]\nlr = -1', "lr > 0"),
+        ("tasks = [", "not valid TOML"),
+    ],
+)
+def test_spec_mistakes_are_one_line_exit_2(tmp_path, monkeypatch, capsys, text, message):
+    spec = tmp_path / "spec.toml"
+    spec.write_text(text)
+    code, _out, err = run_cli(monkeypatch, capsys, "bench", spec, "--out", tmp_path / "b")
+    assert code == 2 and message in err and len(err.strip().splitlines()) == 1, err
+    assert not (tmp_path / "b").exists()
+
+
+def test_unknown_preset_and_missing_out(tmp_path, monkeypatch, capsys):
+    code, _, err = run_cli(monkeypatch, capsys, "bench", "--preset", "nope", "--out", tmp_path)
+    assert code == 2 and "unknown preset 'nope'" in err
+    code, _, err = run_cli(monkeypatch, capsys, "bench", "--preset", "smoke")
+    assert code == 2 and "--out DIR" in err
+
+
+def test_dry_run_lists_the_jobs(tmp_path, monkeypatch, capsys):
+    code, out, _ = run_cli(monkeypatch, capsys, "bench", "--preset", "paper-metaworld", "--out",
+                           tmp_path / "b", "--dry-run")  # fmt: skip
+    # 3 tasks x (2 fastdp seeds + 1 unet) runs x (9 settings + top5)
+    assert code == 0 and "90 cells" in out and "train:stick-push__unet-small__s0" in out
+    assert not (tmp_path / "b").exists()
+
+
+# --------------------------------------------------------------------------- end to end
+
+
+@pytest.fixture(scope="module")
+def bench(tmp_path_factory):
+    """The tiny bench run once through the CLI: (spec path, out dir, bench.json)."""
+    root = tmp_path_factory.mktemp("bench")
+    spec = root / "tiny.toml"
+    spec.write_text(TINY_SPEC)
+    out = root / "out"
+    mp, cap = pytest.MonkeyPatch(), _Capture()
+    code, stdout, _ = run_cli(mp, cap, "bench", spec, "--out", out, "--workers", "1",
+                              "--no-progress")  # fmt: skip
+    mp.undo()
+    assert code == 0, stdout
+    return spec, out, json.loads((out / "bench.json").read_text())
+
+
+class _Capture:
+    """capsys for a module-scoped fixture: the CLI prints to the real stdout, nothing to read."""
+
+    def readouterr(self):
+        return type("C", (), {"out": "", "err": ""})()
+
+
+def test_bench_json_has_every_cell_with_the_schema(bench):
+    _spec, _out, data = bench
+    cells = data["cells"]
+    assert data["spec"]["name"] == "tiny" and data["machine"]
+    ok = [c for c in cells if not c.get("error")]
+    got = sorted((c["setting"], c["protocol"]) for c in ok)
+    assert got == sorted([("warm-history-5", "top5"), ("cold-2", "final"),
+                          ("warm-history-2", "final"), ("warm-plan-1", "final"),
+                          ("cold-2", "probe"), ("warm-history-2", "probe"),
+                          ("warm-plan-1", "probe")])  # fmt: skip
+    for cell in ok:
+        assert CELL_FIELDS <= set(cell), CELL_FIELDS - set(cell)
+        assert cell["variant"] == "tiny" and cell["backbone"] == "mamba"
+        assert cell["budget"] == {"epochs": 1, "max_minutes": None}
+        assert cell["recipe"]["trained"]["epochs"] == 1
+        assert cell["config"]["policy"]["hidden_dim"] == 32
+    final = {c["setting"]: c for c in ok if c["protocol"] == "final"}
+    assert final["cold-2"]["episodes"] == 2 and final["warm-plan-1"]["episodes"] == 3
+    for cell in final.values():
+        assert len(cell["outcomes"]) == cell["episodes"] and cell["latency_p50_ms"] > 0
+        assert 0 <= cell["ci95"][0] <= cell["ci95"][1] <= 1
+    top5 = next(c for c in ok if c["protocol"] == "top5")
+    assert top5["episodes"] == 1 and top5["evaluations"][0]["epoch"] == 1
+    probe = {c["setting"]: c for c in ok if c["protocol"] == "probe"}
+    assert probe["cold-2"]["prior_shift"] == 0.0  # no prior reaches a cold start
+    assert probe["warm-history-2"]["prior_shift"] > 0 and probe["cold-2"]["windows"] == 8
+
+
+def test_a_failed_training_is_recorded_and_the_rest_goes_on(bench):
+    _spec, out, data = bench
+    failed = [c for c in data["cells"] if c.get("error")]
+    assert {(c["variant"], c["protocol"]) for c in failed} == {
+        ("broken", "top5"), ("broken", "final"), ("broken", "probe")}  # fmt: skip
+    assert all("divisible by 4" in c["error"] for c in failed)
+    tables = (out / "tables.md").read_text()
+    assert "## Failed cells" in tables and "divisible by 4" in tables
+
+
+def test_tables_and_plots(bench):
+    _spec, out, _data = bench
+    tables = (out / "tables.md").read_text()
+    for heading in ("## Table 4 shape", "## Table 5 shape", "## Table 6 shape",
+                    "## Every run", "## Open-loop probe"):  # fmt: skip
+        assert heading in tables
+    assert "| warm-history-2 | " in tables and "vs cold-2" in tables
+    for name in ("success_vs_steps.png", "success_vs_latency.png", "training.png"):
+        assert (out / "plots" / name).stat().st_size > 1000
+
+
+def test_rerun_does_no_new_work_and_an_interrupted_cell_is_redone(bench, tmp_path):
+    spec_path, out, data = bench
+    spec = load_spec(spec_path)
+    spec = type(spec)(**{**spec.__dict__, "variants": spec.variants[:1]})  # drop "broken"
+    run = out / "runs" / "drawer-close__tiny__s0"
+    trained = (run / "summary.json").stat().st_mtime_ns
+    assert run_bench(spec, out, progress=False)["jobs_run"] == 0
+    # a cell lost as if the bench was killed while evaluating it: only that evaluation reruns,
+    # on the same checkpoint, episodes and noise
+    cells = json.loads((out / "bench.json").read_text())["cells"]
+    lost = next(c for c in cells if c["protocol"] == "final" and c["setting"] == "warm-plan-1")
+    kept = [c for c in cells if c is not lost]
+    (out / "bench.json").write_text(json.dumps({**data, "cells": kept}))
+    summary = run_bench(spec, out, progress=False)
+    assert summary["new_cells"] == 1  # (its collect and train jobs only find their outputs)
+    again = json.loads((out / "bench.json").read_text())["cells"]
+    redone = next(c for c in again if c["key"] == lost["key"])
+    assert redone["outcomes"] == lost["outcomes"] and len(again) == len(cells)
+    assert (run / "summary.json").stat().st_mtime_ns == trained
+
+
+def test_pool_backend_runs_jobs_in_processes(bench):
+    from fastdp.bench.backends import PoolBackend
+    from fastdp.bench.jobs import Job
+
+    _spec, out, _data = bench
+    backend = PoolBackend(2)
+    try:
+        data = {"episodes": 2, "num_points": 64}
+        args = {"task": "metaworld/drawer-close", "data": data}
+        job = Job("collect", "c", {**args, "out": str(out / "data" / "drawer-close.zarr")})
+        handle = backend.submit(job)
+        (done,) = backend.wait([handle])
+        assert backend.result(done)["reused"] is True
+    finally:
+        backend.close()
+
+
+def test_ray_backend_with_a_local_instance(bench):
+    ray = pytest.importorskip("ray")
+    from fastdp.bench.backends import RayBackend
+
+    spec_path, out, data = bench
+    spec = load_spec(spec_path)
+    spec = type(spec)(**{**spec.__dict__, "variants": spec.variants[:1]})
+    cells = json.loads((out / "bench.json").read_text())["cells"]
+    lost = next(c for c in cells if c["protocol"] == "final" and c["setting"] == "cold-2")
+    (out / "bench.json").write_text(json.dumps({**data, "cells": [c for c in cells if c is not
+                                                                  lost]}))  # fmt: skip
+    ray.init(num_cpus=1, include_dashboard=False, log_to_driver=False)
+    try:
+        summary = run_bench(spec, out, RayBackend(), progress=False)
+    finally:
+        ray.shutdown()
+    assert summary["new_cells"] == 1
+    redone = next(c for c in json.loads((out / "bench.json").read_text())["cells"]
+                  if c["key"] == lost["key"])  # fmt: skip
+    assert redone["outcomes"] == lost["outcomes"]
+
+
+def test_ray_missing_is_one_clear_error(monkeypatch):
+    import builtins
+
+    from fastdp.bench.backends import RayBackend
+
+    real_import = builtins.__import__
+
+    def no_ray(name, *args, **kwargs):
+        if name == "ray":
+            raise ImportError("no ray")
+        return real_import(name, *args, **kwargs)
+
+    monkeypatch.setattr(builtins, "__import__", no_ray)
+    with pytest.raises(FastDPError, match=r"pip install 'fastdp\[ray\]'"):
+        RayBackend()
+
+
+def test_spec_of_a_path_must_exist(tmp_path):
+    with pytest.raises(FastDPError, match="no spec file"):
+        load_spec(Path(tmp_path / "none.toml"))
