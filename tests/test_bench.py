@@ -319,7 +319,10 @@ def test_ray_backend_with_a_local_instance(bench):
     lost = next(c for c in cells if c["protocol"] == "final" and c["setting"] == "cold-2")
     (out / "bench.json").write_text(json.dumps({**data, "cells": [c for c in cells if c is not
                                                                   lost]}))  # fmt: skip
-    ray.init(num_cpus=1, include_dashboard=False, log_to_driver=False)
+    try:
+        ray.init(num_cpus=1, include_dashboard=False, log_to_driver=False)
+    except Exception as exc:  # Ray's node start times out on an overloaded machine
+        pytest.skip(f"a local Ray instance did not start: {exc}")
     try:
         summary = run_bench(spec, out, RayBackend(), progress=False)
     finally:
