@@ -234,7 +234,7 @@ def test_bench_json_has_every_cell_with_the_schema(bench):
     for cell in ok:
         assert CELL_FIELDS <= set(cell), CELL_FIELDS - set(cell)
         assert cell["variant"] == "tiny" and cell["backbone"] == "mamba"
-        assert cell["budget"] == {"epochs": 1, "max_minutes": None}
+        assert cell["budget"] == {"epochs": 1, "budget_minutes": None, "max_minutes": None}
         assert cell["recipe"]["trained"]["epochs"] == 1
         assert cell["config"]["policy"]["hidden_dim"] == 32
     final = {c["setting"]: c for c in ok if c["protocol"] == "final"}

@@ -54,6 +54,10 @@ def evaluate_setting(
         "mean_steps_to_success": result["mean_steps_to_success"],
         "n_errors": result["n_errors"],
         "outcomes": [e["success"] for e in result["per_episode"]],
+        # where each episode stopped making progress (fastdp.rollout.stats.reward_progress)
+        "stall_steps": [e["stall_step"] for e in result["per_episode"]],
+        "best_rewards": [e["best_reward"] for e in result["per_episode"]],
+        "episode_steps": [e["steps"] for e in result["per_episode"]],
         "seed": seed,
         "workers": result["workers"],
         "wall_s": time.perf_counter() - started,

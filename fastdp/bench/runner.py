@@ -166,7 +166,7 @@ class Matrix:
         train = saved["train"]
         return {
             "config": {"variant": dataclasses.asdict(variant), "policy": saved["policy"]},
-            "budget": {"epochs": train["epochs"], "max_minutes": train["max_minutes"]},
+            "budget": {key: train.get(key) for key in ("epochs", "budget_minutes", "max_minutes")},
             "recipe": recipe(run),
             "horizon": saved["policy"]["horizon"],
             "machine": self.store.header["machine"],

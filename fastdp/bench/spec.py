@@ -6,7 +6,7 @@
     settings = ["cold-10", "warm-history-5"]
     protocols = ["top5", "final"]     # and "probe" (open loop)
     [data]    episodes, num_points, seed, workers, max_episode_steps, keep_failures
-    [budget]  epochs, max_minutes     # per training run (a variant's [train] may override)
+    [budget]  epochs, budget_minutes, max_minutes   # per run (a variant's [train] may override)
     [train]   any TrainConfig field, for every run (eval_every, batch_size, threads, ...)
     [eval]    episodes, episodes_per_setting, seed, workers, threads, max_episode_steps, device
     [probe]   episodes, seed, windows
@@ -57,6 +57,7 @@ class BudgetSpec:
     """The training budget of every run: epochs (the LR schedule's plan) and/or minutes."""
 
     epochs: int = 3000
+    budget_minutes: float | None = None  # plan the run to this time (`fastdp train --budget-minutes`)
     max_minutes: float | None = None
 
 

@@ -131,15 +131,7 @@ def train(
         rng.seed_everything(config.seed)
         latest = run.latest if resume else None
         opt = _optimisation(policy_config, train_set, config, device, ranks, latest)
-        if resume:
-            counters = _restore(opt, run.load_trainer_state(), ranks.rank, config)
-            if ranks.is_main:
-                run.truncate_metrics(counters.epoch)
-                console.print(f"resuming {run.path} after epoch {counters.epoch} "
-                              f"(step {counters.step})")  # fmt: skip
-        else:
-            counters = Counters()
-            torch.manual_seed(config.seed + ranks.rank)  # each rank draws its own diffusion noise
+        counters = _counters(opt, run, resume, config, ranks, console)
         opt.model = ddp.wrap(LossModule(opt.policy), device, ranks.world)
 
         # ---- the loop: one seeded permutation per epoch, this rank's shard of it in batches
@@ -165,25 +157,25 @@ def train(
                     record["val_loss"] = evaluation.validation_loss(
                         opt.ema.model, val_set, config.batch_size, device)  # fmt: skip
                 evaluate_now = config.eval_every > 0 and (last or done % config.eval_every == 0)
+                result = None
                 if ranks.is_main and evaluate_now:
-                    result = evaluation.rollouts(opt.ema.model, task, config, env_kwargs, device)
-                    record.update(success_rate=result["success_rate"], success_ci95=result["ci95"])
-                    counters.evals.append({"epoch": done, "success_rate": result["success_rate"]})
-                    bar.print(display.describe_evaluation(done, result, task))
-                    if config.budget_minutes and len(counters.evals) == 1 and not last:
-                        _follow_budget(opt, config, counters, ranks, bar, first_evaluation=True)
+                    result = _evaluate(opt, task, config, env_kwargs, device, record, counters, bar)
+                if (
+                    config.budget_minutes
+                    and evaluate_now
+                    and done == config.eval_every
+                    and not last
+                ):
+                    _follow_budget(opt, config, counters, ranks, bar, first_evaluation=True)
                 if ranks.is_main:
                     run.append_metrics(record)
-                    logger.log_epoch(record, result if evaluate_now else None)
+                    logger.log_epoch(record, result)
                 if checkpoint_due:
                     _save_checkpoint(run, opt, counters, meta, ranks, final=last)
                     if ranks.is_main:
                         plots.plot_curves(run.read_metrics(), run.path)
-                        bar.print(
-                            display.describe_record(
-                                record, counters.planned_epochs or config.epochs
-                            )
-                        )
+                        planned = counters.planned_epochs or config.epochs
+                        bar.print(display.describe_record(record, planned))
                 if stop_reason:
                     break
 
@@ -233,6 +225,27 @@ def _optimisation(
         optimizer, lr_lambda(config.epochs * steps_per_epoch, config.lr_warmup_steps)
     )
     return Optimisation(policy, ema, optimizer, scheduler, steps_per_epoch)
+
+
+def _counters(opt: Optimisation, run: RunDir, resume: bool, config, ranks, console) -> Counters:
+    """A new run's counters (and its rank's noise seed), or a resumed run's, restored."""
+    if not resume:
+        torch.manual_seed(config.seed + ranks.rank)  # each rank draws its own diffusion noise
+        return Counters()
+    counters = _restore(opt, run.load_trainer_state(), ranks.rank, config)
+    if ranks.is_main:
+        run.truncate_metrics(counters.epoch)
+        console.print(f"resuming {run.path} after epoch {counters.epoch} (step {counters.step})")
+    return counters
+
+
+def _evaluate(opt: Optimisation, task, config, env_kwargs, device, record, counters, bar) -> dict:
+    """Rollouts of the EMA policy after the epoch just done; booked in `record` and `counters`."""
+    result = evaluation.rollouts(opt.ema.model, task, config, env_kwargs, device)
+    record.update(success_rate=result["success_rate"], success_ci95=result["ci95"])
+    counters.evals.append({"epoch": counters.epoch, "success_rate": result["success_rate"]})
+    bar.print(display.describe_evaluation(counters.epoch, result, task))
+    return result
 
 
 def _follow_budget(opt: Optimisation, config, counters: Counters, ranks, bar, first_evaluation):
