@@ -19,7 +19,8 @@ from fastdp.envs.mpc import MPCConfig, MPCPlanner
 
 EXPERT_NAME = "AdroitMPCExpert"
 
-# Per-task defaults, tuned on seeded episodes (docs/adroit.md, benchmarks/adroit_expert.py).
+# Per-task defaults: door and relocate tuned on a few seeded episodes, hammer and pen not yet
+# (docs/adroit.md, benchmarks/adroit_expert.py).
 DEFAULT_CONFIGS: dict[str, MPCConfig] = {
     "door": MPCConfig(samples=32, horizon=16, knots=3, noise_std=0.3, replan_every=2),
     "relocate": MPCConfig(samples=24, horizon=12, knots=3, noise_std=0.3, replan_every=2),
