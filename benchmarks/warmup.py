@@ -26,6 +26,8 @@ import json
 import sys
 from pathlib import Path
 
+import numpy as np
+
 from fastdp.bench.cells import evaluate_setting, machine, recipe
 from fastdp.bench.plots import plot_success_vs_steps
 from fastdp.bench.settings import Setting, parse_setting, setting_fields
@@ -64,7 +66,10 @@ def render_tables(cells: list[dict]) -> str:
         "Made by `benchmarks/warmup.py`; every setting of a run plays the same episodes and noise.",
         "Δ and p: this setting minus its control (warm-P-N vs cold-N, cold-N vs cold-10) on the",
         "same episodes, exact McNemar. Jump: mean |Δa| across chunk boundaries; step: within",
-        "chunks. Latency: policy call p50 per chunk.",
+        "chunks. Latency: policy call p50 per chunk. Failures stall at: the median env step after",
+        "which a failed episode's best shaped reward so far stopped growing (by >1% of its best;",
+        "fastdp.rollout.stats.reward_progress), and the mean best reward those episodes reached",
+        "(Meta-World: 10 is the goal).",
     ]
     for run in dict.fromkeys(c["run"] for c in cells):
         rows = [c for c in cells if c["run"] == run]
@@ -80,8 +85,9 @@ def render_tables(cells: list[dict]) -> str:
             f"{first['seed'] + first['episodes'] - 1}), {first['workers']} workers. "
             f"Machine: {first.get('machine')}.",
             "",
-            "| setting | success | 95% CI | Δ vs control | McNemar p | p50 ms | jump | step |",
-            "|---|---|---|---|---|---|---|---|",
+            "| setting | success | 95% CI | Δ vs control | McNemar p | p50 ms | jump | step "
+            "| failures stall at | their best reward |",
+            "|---|---|---|---|---|---|---|---|---|---|",
         ]
         for c in rows:
             control = by_name.get(Setting(**setting_fields(c)).control)
@@ -100,9 +106,21 @@ def render_tables(cells: list[dict]) -> str:
                 f"| {c['setting']} | {c['successes']}/{c['episodes']} ({c['success_rate']:.0%}) | "
                 f"{c['ci95'][0]:.0%}–{c['ci95'][1]:.0%} | {delta} | {p} | "
                 f"{_fmt(c['latency_p50_ms'], '.1f')} | {_fmt(sm['boundary_jump'], '.3f')} | "
-                f"{_fmt(sm['step_change'], '.3f')} |"
+                f"{_fmt(sm['step_change'], '.3f')} | {_failure_stall(c)} |"
             )
     return "\n".join(lines) + "\n"
+
+
+def _failure_stall(cell: dict) -> str:
+    """`median stall step | mean best reward` of the cell's failed episodes (– if unrecorded)."""
+    stalls, best = cell.get("stall_steps"), cell.get("best_rewards")
+    if not stalls:
+        return "– | –"
+    failed = [i for i, ok in enumerate(cell["outcomes"]) if not ok]
+    if not failed:
+        return "no failures | –"
+    median = float(np.median([stalls[i] for i in failed]))
+    return f"{median:.0f} | {np.mean([best[i] for i in failed]):.2f}"
 
 
 def _fmt(value, spec: str) -> str:

@@ -57,7 +57,7 @@ class BudgetSpec:
     """The training budget of every run: epochs (the LR schedule's plan) and/or minutes."""
 
     epochs: int = 3000
-    budget_minutes: float | None = None  # plan the run to this time (`fastdp train --budget-minutes`)
+    budget_minutes: float | None = None  # plan the run to this time (train --budget-minutes)
     max_minutes: float | None = None
 
 
