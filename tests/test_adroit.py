@@ -163,7 +163,11 @@ def test_task_specs_match_the_real_envs():
     ]
     for name, task in ADROIT_TASKS.items():
         spec = get_task(f"adroit/{name}")
-        assert (spec.env_id, spec.expert, spec.agent_pos_dim) == (task.env_id, None, 24)
+        assert (spec.env_id, spec.expert, spec.agent_pos_dim) == (
+            task.env_id,
+            "AdroitMPCExpert",
+            24,
+        )
         env = gym.make(task.env_id)
         env.reset(seed=0)
         sim = env.unwrapped
