@@ -134,6 +134,26 @@ def test_setting_grammar_and_training_setting():
     assert (warm.warm, warm.steps, warm.prior, warm.start, warm.control) == (
         True, 3, "plan", "0.4", "cold-3")  # fmt: skip
     assert parse_setting("cold-5").control == "cold-10"
+    assert not warm.forward and parse_setting("warm-history-5~0.5").forward
+
+
+def test_forward_process_start_matches_the_noise_to_the_start_timestep():
+    import math
+
+    from fastdp.bench.settings import chunk_policy
+    from fastdp.policy import FastDPPolicy
+    from fastdp.policy.config import PolicyConfig
+
+    policy = FastDPPolicy(PolicyConfig(n_layers=1, hidden_dim=16), normalizer=None)
+    runner = chunk_policy(policy, parse_setting("warm-history-5~0.5"), "cpu").policy
+    k = runner.warmup_start_timestep
+    abar = float(runner.scheduler._abar[k])
+    assert k == 50 and runner.config.warmup_std == pytest.approx(math.sqrt((1 - abar) / abar))
+    same_noise = chunk_policy(policy, parse_setting("warm-history-5@0.5"), "cpu").policy
+    assert same_noise.config.warmup_std == policy.config.warmup_std  # @: the policy's own noise
+
+
+def test_setting_grammar_rejects():
     with pytest.raises(FastDPError, match="unknown setting 'warm-5'"):
         parse_setting("warm-5")
     assert training_setting({"warmup": True, "warmup_steps": 5}) == "warm-history-5"

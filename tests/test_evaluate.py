@@ -311,3 +311,20 @@ def test_eval_cli_torch_and_onnx_play_the_same_episodes(tmp_path):
     for a, b in zip(torch_results["per_episode"], onnx_results["per_episode"], strict=True):
         assert a["initial_obs_digest"] == b["initial_obs_digest"]
         assert a["return"] == pytest.approx(b["return"], rel=1e-4)  # same actions up to ~1e-6
+
+
+def test_eval_cli_cold_steps_sets_the_cold_ddim_steps(tmp_path):
+    from typer.testing import CliRunner
+
+    from fastdp.cli.main import app
+
+    ckpt = tiny_checkpoint(tmp_path / "ckpt")
+    args = ["eval", str(ckpt), "--episodes", "1", "--steps", "8", "--no-warmup", "--cold-steps"]
+    done = CliRunner().invoke(app, [*args, "3", "--out", str(tmp_path / "cold3")])
+    assert done.exit_code == 0, done.output
+    policy = json.loads((tmp_path / "cold3" / "results.json").read_text())["policy"]
+    assert policy["num_steps"] == 3 and policy["warmup"] is False
+    refused = CliRunner().invoke(app, [*args, "0"])
+    assert isinstance(refused.exception, FastDPError) and "--cold-steps must be >= 1" in str(
+        refused.exception
+    )

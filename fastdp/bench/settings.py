@@ -2,7 +2,10 @@
 
     cold-N                 pure noise, N DDIM steps
     warm-<prior>-N         from the prior chunk (history | plan), N steps from the matched timestep
-    warm-<prior>-N@F       the same from schedule fraction F (e.g. warm-history-5@0.3)
+    warm-<prior>-N@F       the same from schedule fraction F (e.g. warm-history-5@0.3), with the
+                           policy's warmup_std noise around the prior
+    warm-<prior>-N~F       from fraction F as a forward-process sample of the prior: the noise
+                           std is the one timestep F*100 has, sqrt((1 - abar_k) / abar_k) (SDEdit)
     warm-random-N          control: a prior drawn uniformly in the action range, N steps
 
 Every setting of a run plays the same episodes with the same noise streams, so two settings
@@ -13,6 +16,7 @@ each cold-N with cold-10.
 from __future__ import annotations
 
 import dataclasses
+import math
 import re
 import zlib
 
@@ -20,8 +24,8 @@ import numpy as np
 
 from fastdp.errors import FastDPError
 
-SETTING = re.compile(r"^(?:cold-(\d+)|warm-(history|plan|random)-(\d+)(?:@([0-9.]+))?)$")
-SETTING_HELP = "cold-N or warm-history|plan|random-N[@fraction]"
+SETTING = re.compile(r"^(?:cold-(\d+)|warm-(history|plan|random)-(\d+)(?:([@~])([0-9.]+))?)$")
+SETTING_HELP = "cold-N or warm-history|plan|random-N[@fraction|~fraction]"
 
 
 @dataclasses.dataclass(frozen=True)
@@ -31,6 +35,7 @@ class Setting:
     steps: int
     prior: str = "history"  # history | plan | random
     start: str = "matched"  # or a schedule fraction
+    forward: bool = False  # the start is q(x_k | prior): the noise std matched to k
 
     @property
     def control(self) -> str:
@@ -48,7 +53,7 @@ def parse_setting(name: str) -> Setting:
     match = SETTING.match(str(name))
     if not match:
         raise FastDPError(f"unknown setting {name!r}: use {SETTING_HELP}")
-    cold_steps, prior, warm_steps, start = match.groups()
+    cold_steps, prior, warm_steps, mark, start = match.groups()
     steps = int(cold_steps or warm_steps)
     if steps < 1:
         raise FastDPError(f"setting {name!r}: at least 1 DDIM step")
@@ -56,12 +61,13 @@ def parse_setting(name: str) -> Setting:
         raise FastDPError(f"setting {name!r}: the start fraction must be in (0, 1]")
     if cold_steps:
         return Setting(name, False, steps)
-    return Setting(name, True, steps, prior, start or "matched")
+    return Setting(name, True, steps, prior, start or "matched", mark == "~")
 
 
 def setting_fields(cell: dict) -> dict:
     """The Setting fields a cell stores beside its results."""
-    return {f.name: cell[f.name] for f in dataclasses.fields(Setting)}
+    defaults = {f.name: f.default for f in dataclasses.fields(Setting)}
+    return {name: cell.get(name, default) for name, default in defaults.items()}
 
 
 def training_setting(policy_config: dict) -> str:
@@ -105,8 +111,13 @@ def chunk_policy(policy, setting: Setting, device: str):
     """The runner callable for one setting (the policy rebuilt when the start point changes)."""
     from fastdp.policy import FastDPPolicy, TorchChunkPolicy
 
-    if setting.warm and setting.start != policy.config.warmup_start:
+    if setting.warm and (setting.start != policy.config.warmup_start or setting.forward):
         config = dataclasses.replace(policy.config, warmup_start=setting.start)
+        if (
+            setting.forward
+        ):  # the std that makes x_k = sqrt(abar_k) (prior + std noise) q(x_k|prior)
+            abar = float(policy.scheduler._abar[policy.scheduler.start_timestep(setting.start, 0)])
+            config = dataclasses.replace(config, warmup_std=math.sqrt((1 - abar) / abar))
         rebuilt = FastDPPolicy(config, policy.normalizer)
         rebuilt.load_state_dict(policy.state_dict())
         policy = rebuilt.to(device).eval()

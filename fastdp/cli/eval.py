@@ -11,7 +11,9 @@ from rich.table import Table
 from fastdp.errors import FastDPError
 
 
-def _load_torch_policy(path: str, device: str, threads: int, warmup, warmup_steps, prior):
+def _load_torch_policy(
+    path: str, device: str, threads: int, warmup, warmup_steps, prior, cold_steps=None
+):
     """(runner callable, policy config dict, task id or None) from a run or checkpoint dir."""
     import torch
 
@@ -22,7 +24,9 @@ def _load_torch_policy(path: str, device: str, threads: int, warmup, warmup_step
 
     run_config = read_run_config(path)
     policy = FastDPPolicy.from_pretrained(path, device=device)
-    chunk_policy = TorchChunkPolicy(policy, device=device, warmup=warmup, warmup_steps=warmup_steps)
+    chunk_policy = TorchChunkPolicy(
+        policy, device=device, warmup=warmup, warmup_steps=warmup_steps, num_steps=cold_steps
+    )
     if prior is not None:
         chunk_policy.warmup_prior = prior  # the runner builds the prior; the network is unchanged
     shapes = dict(run_config.get("policy", {}))
@@ -145,6 +149,13 @@ def eval_command(
     prior: str = typer.Option(
         None, "--prior", help="Warm-start prior: history (executed actions) or plan."
     ),
+    cold_steps: int = typer.Option(
+        None,
+        "--cold-steps",
+        help="DDIM steps of a cold-started chunk (default: the policy's, 10). With --no-warmup "
+        "every chunk is cold: --no-warmup --cold-steps 5 is the setting that did no harm on the "
+        "tasks measured (docs/evaluation.md).",
+    ),
     workers: int = typer.Option(1, "--workers", help="Parallel env processes."),
     videos: int = typer.Option(0, "--videos", help="Write MP4s of the first K episodes."),
     out: Path = typer.Option(
@@ -172,12 +183,14 @@ def eval_command(
 
     if prior is not None and prior not in WARMUP_PRIORS:
         raise FastDPError(f"--prior must be one of {', '.join(WARMUP_PRIORS)}, not {prior!r}")
+    if cold_steps is not None and (cold_steps < 1 or onnx is not None):
+        raise FastDPError("--cold-steps must be >= 1, and is fixed in an exported graph")
     if onnx is not None:
         policy, shapes, trained_task = _load_onnx_policy(onnx, threads, warmup, warmup_steps, prior)
         default_out = onnx.with_name(onnx.stem + "_eval")
     elif path is not None:
         policy, shapes, trained_task = _load_torch_policy(
-            path, device, threads, warmup, warmup_steps, prior
+            path, device, threads, warmup, warmup_steps, prior, cold_steps
         )
         default_out = Path(path) / "eval"
     else:
