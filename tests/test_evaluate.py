@@ -328,3 +328,22 @@ def test_eval_cli_cold_steps_sets_the_cold_ddim_steps(tmp_path):
     assert isinstance(refused.exception, FastDPError) and "--cold-steps must be >= 1" in str(
         refused.exception
     )
+
+
+def test_eval_cli_forward_noise_start(tmp_path):
+    import math
+
+    from typer.testing import CliRunner
+
+    from fastdp.cli.main import app
+    from fastdp.policy import FastDPPolicy
+
+    ckpt = tiny_checkpoint(tmp_path / "ckpt")
+    args = ["eval", str(ckpt), "--episodes", "1", "--steps", "8", "--warmup-start", "0.5"]
+    done = CliRunner().invoke(app, [*args, "--forward-noise", "--out", str(tmp_path / "fwd")])
+    assert done.exit_code == 0, done.output
+    policy = json.loads((tmp_path / "fwd" / "results.json").read_text())["policy"]
+    scheduler = FastDPPolicy.from_pretrained(ckpt).scheduler
+    abar = float(scheduler._abar[scheduler.start_timestep("0.5", 0.0)])
+    assert policy["warmup_start"] == "0.5"
+    assert policy["warmup_std"] == pytest.approx(math.sqrt((1 - abar) / abar))

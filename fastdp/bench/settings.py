@@ -16,7 +16,6 @@ each cold-N with cold-10.
 from __future__ import annotations
 
 import dataclasses
-import math
 import re
 import zlib
 
@@ -109,18 +108,10 @@ def random_prior(noise: np.ndarray, low, high) -> np.ndarray:
 
 def chunk_policy(policy, setting: Setting, device: str):
     """The runner callable for one setting (the policy rebuilt when the start point changes)."""
-    from fastdp.policy import FastDPPolicy, TorchChunkPolicy
+    from fastdp.policy import TorchChunkPolicy
 
     if setting.warm and (setting.start != policy.config.warmup_start or setting.forward):
-        config = dataclasses.replace(policy.config, warmup_start=setting.start)
-        if (
-            setting.forward
-        ):  # the std that makes x_k = sqrt(abar_k) (prior + std noise) q(x_k|prior)
-            abar = float(policy.scheduler._abar[policy.scheduler.start_timestep(setting.start, 0)])
-            config = dataclasses.replace(config, warmup_std=math.sqrt((1 - abar) / abar))
-        rebuilt = FastDPPolicy(config, policy.normalizer)
-        rebuilt.load_state_dict(policy.state_dict())
-        policy = rebuilt.to(device).eval()
+        policy = policy.with_warm_start(setting.start, setting.forward).to(device)
     if not setting.warm:
         return TorchChunkPolicy(policy, device=device, warmup=False, num_steps=setting.steps)
     runner = TorchChunkPolicy(policy, device=device, warmup=True, warmup_steps=setting.steps)

@@ -12,7 +12,7 @@ from fastdp.errors import FastDPError
 
 
 def _load_torch_policy(
-    path: str, device: str, threads: int, warmup, warmup_steps, prior, cold_steps=None
+    path: str, device: str, threads: int, warmup, warmup_steps, prior, cold_steps=None, start=None
 ):
     """(runner callable, policy config dict, task id or None) from a run or checkpoint dir."""
     import torch
@@ -24,6 +24,8 @@ def _load_torch_policy(
 
     run_config = read_run_config(path)
     policy = FastDPPolicy.from_pretrained(path, device=device)
+    if start is not None and start != (policy.config.warmup_start, False):
+        policy = policy.with_warm_start(*start)  # (start, forward-process noise)
     chunk_policy = TorchChunkPolicy(
         policy, device=device, warmup=warmup, warmup_steps=warmup_steps, num_steps=cold_steps
     )
@@ -149,6 +151,18 @@ def eval_command(
     prior: str = typer.Option(
         None, "--prior", help="Warm-start prior: history (executed actions) or plan."
     ),
+    warmup_start: str = typer.Option(
+        None,
+        "--warmup-start",
+        help="Where warm chunks start: matched (the paper's: the timestep whose noise level is "
+        "--warmup-std's) or a schedule fraction such as 0.5. (default: as trained)",
+    ),
+    forward_noise: bool = typer.Option(
+        False,
+        "--forward-noise",
+        help="Start warm chunks from a forward-process sample of the prior at --warmup-start (the "
+        "noise of that timestep, SDEdit) instead of --warmup-std's small noise.",
+    ),
     cold_steps: int = typer.Option(
         None,
         "--cold-steps",
@@ -185,12 +199,17 @@ def eval_command(
         raise FastDPError(f"--prior must be one of {', '.join(WARMUP_PRIORS)}, not {prior!r}")
     if cold_steps is not None and (cold_steps < 1 or onnx is not None):
         raise FastDPError("--cold-steps must be >= 1, and is fixed in an exported graph")
+    start = None
+    if warmup_start is not None or forward_noise:
+        if onnx is not None:
+            raise FastDPError("the warm start is fixed in an exported graph; re-export instead")
+        start = (warmup_start or "matched", forward_noise)
     if onnx is not None:
         policy, shapes, trained_task = _load_onnx_policy(onnx, threads, warmup, warmup_steps, prior)
         default_out = onnx.with_name(onnx.stem + "_eval")
     elif path is not None:
         policy, shapes, trained_task = _load_torch_policy(
-            path, device, threads, warmup, warmup_steps, prior, cold_steps
+            path, device, threads, warmup, warmup_steps, prior, cold_steps, start
         )
         default_out = Path(path) / "eval"
     else:

@@ -9,6 +9,7 @@ warmup_std, so that x_k is a proper sample of q(x_k | prior)) or a fraction of t
 
 from __future__ import annotations
 
+import dataclasses
 import math
 from pathlib import Path
 
@@ -235,6 +236,18 @@ class FastDPPolicy(nn.Module):
             actions[rows] = self.sample(noise[rows], cold_timesteps, cond[rows])
         return self.normalizer.unnormalize("action", actions)
 
+    def with_warm_start(self, start: str, forward: bool = False) -> FastDPPolicy:
+        """A copy of this policy whose warm chunks start at `start` ("matched" or a schedule
+        fraction such as "0.5"); forward: with the noise of that timestep, std = sqrt((1 - abar_k)
+        / abar_k), so that x_k is a forward-process sample q(x_k | prior) (SDEdit's start)."""
+        config = dataclasses.replace(self.config, warmup_start=start)
+        if forward:
+            abar = float(self.scheduler._abar[self.scheduler.start_timestep(start, 0.0)])
+            config = dataclasses.replace(config, warmup_std=math.sqrt((1 - abar) / abar))
+        policy = FastDPPolicy(config, self.normalizer)
+        policy.load_state_dict(self.state_dict())
+        return policy.to(next(self.parameters()).device).eval()
+
     # ---- checkpoints ----------------------------------------------------------------------------
     def save_pretrained(self, directory, ema_state_dict=None, extra_config=None) -> Path:
         """Write config.json, model/ema (if given)/normalizer .safetensors into `directory`."""
@@ -288,6 +301,7 @@ class TorchChunkPolicy:
         self.action_dim = cfg.action_dim
         self.warmup = cfg.warmup if warmup is None else bool(warmup)
         self.warmup_prior = cfg.warmup_prior
+        self.warmup_start, self.warmup_std = cfg.warmup_start, cfg.warmup_std
         self.warmup_steps = warmup_steps or cfg.warmup_steps
         self.num_steps = num_steps or cfg.num_inference_steps
         self._uses_prior = self.warmup or cfg.condition_on_prior

@@ -78,8 +78,9 @@ def _mean_defined(values: list[float | None]) -> float | None:
 
 def _policy_description(policy) -> dict:
     names = ["n_obs_steps", "horizon", "n_action_steps", "warmup", "warmup_prior", "warmup_steps"]
-    names += ["num_steps"]
-    return {k: getattr(policy, k) for k in names if isinstance(getattr(policy, k, None), int | str)}
+    names += ["num_steps", "warmup_start", "warmup_std"]
+    kinds = int | float | str
+    return {k: getattr(policy, k) for k in names if isinstance(getattr(policy, k, None), kinds)}
 
 
 def evaluate(
