@@ -71,8 +71,8 @@ def render_tables(cells: list[dict]) -> str:
         "fastdp.rollout.stats.reward_progress), and the mean best reward those episodes reached",
         "(Meta-World: 10 is the goal).",
     ]
-    for run in dict.fromkeys(c["run"] for c in cells):
-        rows = [c for c in cells if c["run"] == run]
+    for run, seed in dict.fromkeys((c["run"], c["seed"]) for c in cells):  # pairs share seeds
+        rows = [c for c in cells if c["run"] == run and c["seed"] == seed]
         by_name = {c["setting"]: c for c in rows}
         first = rows[0]
         trained = first.get("recipe", {}).get("trained", {})
@@ -108,7 +108,39 @@ def render_tables(cells: list[dict]) -> str:
                 f"{_fmt(c['latency_p50_ms'], '.1f')} | {_fmt(sm['boundary_jump'], '.3f')} | "
                 f"{_fmt(sm['step_change'], '.3f')} | {_failure_stall(c)} |"
             )
+    lines += _pooled_tables(cells)
     return "\n".join(lines) + "\n"
+
+
+def _pooled_tables(cells: list[dict]) -> list[str]:
+    """Per run with several seed blocks: each setting played in every block, pooled (the
+    episodes concatenated block by block, so pairs stay paired), against its control."""
+    from fastdp.rollout.stats import mcnemar_exact, wilson_interval
+
+    lines = []
+    for run in dict.fromkeys(c["run"] for c in cells):
+        rows = [c for c in cells if c["run"] == run]
+        seeds = sorted({c["seed"] for c in rows})
+        if len(seeds) < 2:
+            continue
+        pooled = {}
+        for name in dict.fromkeys(c["setting"] for c in rows):
+            blocks = {c["seed"]: c for c in rows if c["setting"] == name}
+            if sorted(blocks) == seeds:
+                pooled[name] = [ok for seed in seeds for ok in blocks[seed]["outcomes"]]
+        lines += ["", f"### `{run}` pooled over env-seed blocks starting at {seeds}", ""]
+        lines += ["| setting | success | 95% CI | Δ vs control | McNemar p |", "|---|" * 5]
+        for name, outcomes in pooled.items():
+            n, k = len(outcomes), sum(outcomes)
+            lo, hi = wilson_interval(k, n)
+            control = parse_setting(name).control
+            delta = p = "–"
+            if control in pooled and control != name:
+                test = mcnemar_exact(outcomes, pooled[control])
+                delta = f"{(k - sum(pooled[control])) / n:+.0%} vs {control}"
+                p = f"{test['p_value']:.2g}"
+            lines.append(f"| {name} | {k}/{n} ({k / n:.0%}) | {lo:.0%}–{hi:.0%} | {delta} | {p} |")
+    return lines
 
 
 def _failure_stall(cell: dict) -> str:
