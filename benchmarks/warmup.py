@@ -129,7 +129,7 @@ def _pooled_tables(cells: list[dict]) -> list[str]:
             if sorted(blocks) == seeds:
                 pooled[name] = [ok for seed in seeds for ok in blocks[seed]["outcomes"]]
         lines += ["", f"### `{run}` pooled over env-seed blocks starting at {seeds}", ""]
-        lines += ["| setting | success | 95% CI | Δ vs control | McNemar p |", "|---|" * 5]
+        lines += ["| setting | success | 95% CI | Δ vs control | McNemar p |", "|" + "---|" * 5]
         for name, outcomes in pooled.items():
             n, k = len(outcomes), sum(outcomes)
             lo, hi = wilson_interval(k, n)
