@@ -31,6 +31,7 @@ import numpy as np
 from fastdp.bench.cells import evaluate_setting, machine, recipe
 from fastdp.bench.plots import plot_success_vs_steps
 from fastdp.bench.settings import Setting, parse_setting, setting_fields
+from fastdp.bench.stats import paired, pooled_pair
 from fastdp.bench.store import commit as commit_paths
 from fastdp.errors import FastDPError
 
@@ -58,8 +59,6 @@ def write_outputs(cells: list[dict], out: Path) -> None:
 
 
 def render_tables(cells: list[dict]) -> str:
-    from fastdp.rollout.stats import mcnemar_exact
-
     lines = [
         "# Warm start vs cold start (closed loop, paired)",
         "",
@@ -91,16 +90,8 @@ def render_tables(cells: list[dict]) -> str:
         ]
         for c in rows:
             control = by_name.get(Setting(**setting_fields(c)).control)
-            delta = p = "–"
-            if (
-                control is not None
-                and control is not c
-                and len(control["outcomes"]) == len(c["outcomes"])
-            ):
-                test = mcnemar_exact(c["outcomes"], control["outcomes"])
-                diff = (c["successes"] - control["successes"]) / c["episodes"]
-                delta = f"{diff:+.0%} vs {control['setting']}"
-                p = f"{test['p_value']:.2g}"
+            pair = paired(c, control) if control is not None and control is not c else None
+            delta, p = _versus(pair, control)
             sm = c["smoothness"]
             lines.append(
                 f"| {c['setting']} | {c['successes']}/{c['episodes']} ({c['success_rate']:.0%}) | "
@@ -115,7 +106,7 @@ def render_tables(cells: list[dict]) -> str:
 def _pooled_tables(cells: list[dict]) -> list[str]:
     """Per run with several seed blocks: each setting played in every block, pooled (the
     episodes concatenated block by block, so pairs stay paired), against its control."""
-    from fastdp.rollout.stats import mcnemar_exact, wilson_interval
+    from fastdp.rollout.stats import wilson_interval
 
     lines = []
     for run in dict.fromkeys(c["run"] for c in cells):
@@ -123,24 +114,31 @@ def _pooled_tables(cells: list[dict]) -> list[str]:
         seeds = sorted({c["seed"] for c in rows})
         if len(seeds) < 2:
             continue
-        pooled = {}
+        pooled = {}  # setting -> its cells, one per seed block
         for name in dict.fromkeys(c["setting"] for c in rows):
-            blocks = {c["seed"]: c for c in rows if c["setting"] == name}
-            if sorted(blocks) == seeds:
-                pooled[name] = [ok for seed in seeds for ok in blocks[seed]["outcomes"]]
+            blocks = [c for c in rows if c["setting"] == name]
+            if sorted(c["seed"] for c in blocks) == seeds:
+                pooled[name] = blocks
         lines += ["", f"### `{run}` pooled over env-seed blocks starting at {seeds}", ""]
         lines += ["| setting | success | 95% CI | Δ vs control | McNemar p |", "|" + "---|" * 5]
-        for name, outcomes in pooled.items():
+        for name, blocks in pooled.items():
+            outcomes = [ok for c in blocks for ok in c["outcomes"]]
             n, k = len(outcomes), sum(outcomes)
             lo, hi = wilson_interval(k, n)
             control = parse_setting(name).control
-            delta = p = "–"
+            pair = None
             if control in pooled and control != name:
-                test = mcnemar_exact(outcomes, pooled[control])
-                delta = f"{(k - sum(pooled[control])) / n:+.0%} vs {control}"
-                p = f"{test['p_value']:.2g}"
+                pair = pooled_pair(blocks, pooled[control])
+            delta, p = _versus(pair, {"setting": control})
             lines.append(f"| {name} | {k}/{n} ({k / n:.0%}) | {lo:.0%}–{hi:.0%} | {delta} | {p} |")
     return lines
+
+
+def _versus(pair: dict | None, control: dict | None) -> tuple[str, str]:
+    """The Δ and McNemar p columns of a paired comparison (fastdp.bench.stats), or dashes."""
+    if pair is None:
+        return "–", "–"
+    return f"{pair['delta']:+.0%} vs {control['setting']}", f"{pair['p_value']:.2g}"
 
 
 def _failure_stall(cell: dict) -> str:

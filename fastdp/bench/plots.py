@@ -28,6 +28,22 @@ def _pooled(cells: list[dict]) -> tuple[float, float, float]:
     return successes / episodes if episodes else 0.0, low, high
 
 
+def _success_panel(ax, title: str, xlabel: str, ylabel: str) -> None:
+    """Title, labels, a 0-1 success axis, grid and legend of one panel."""
+    ax.set_title(title, fontsize=10)
+    ax.set_xlabel(xlabel)
+    ax.set_ylabel(ylabel)
+    ax.set_ylim(-0.05, 1.05)
+    ax.grid(alpha=0.3)
+    ax.legend(fontsize=8)
+
+
+def _save(plt, fig, path: Path) -> None:
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+
+
 def plot_success_vs_steps(
     cells: list[dict], path: Path, group: Callable[[dict], str], title: Callable[[str], str]
 ) -> None:
@@ -56,15 +72,8 @@ def plot_success_vs_steps(
             ]
             label = family if family == "cold" else f"warm {family}"
             ax.errorbar(x, y, yerr=err, marker="o", capsize=3, label=label)
-        ax.set_title(title(name), fontsize=10)
-        ax.set_xlabel("DDIM steps per chunk")
-        ax.set_ylabel("success rate (95% Wilson CI)")
-        ax.set_ylim(-0.05, 1.05)
-        ax.grid(alpha=0.3)
-        ax.legend(fontsize=8)
-    fig.tight_layout()
-    fig.savefig(path, dpi=110)
-    plt.close(fig)
+        _success_panel(ax, title(name), "DDIM steps per chunk", "success rate (95% Wilson CI)")
+    _save(plt, fig, path)
 
 
 def plot_success_vs_latency(cells: list[dict], path: Path) -> None:
@@ -87,15 +96,8 @@ def plot_success_vs_latency(cells: list[dict], path: Path) -> None:
                 ax.annotate(setting, (ms, rate), fontsize=6, xytext=(2, 2),
                             textcoords="offset points")  # fmt: skip
         ax.set_xscale("log")
-        ax.set_title(task, fontsize=10)
-        ax.set_xlabel("policy call p50 per chunk (ms)")
-        ax.set_ylabel("success rate")
-        ax.set_ylim(-0.05, 1.05)
-        ax.grid(alpha=0.3)
-        ax.legend(fontsize=8)
-    fig.tight_layout()
-    fig.savefig(path, dpi=110)
-    plt.close(fig)
+        _success_panel(ax, task, "policy call p50 per chunk (ms)", "success rate")
+    _save(plt, fig, path)
 
 
 def plot_training_curves(runs: dict[str, list[dict]], path: Path) -> None:
@@ -116,6 +118,4 @@ def plot_training_curves(runs: dict[str, list[dict]], path: Path) -> None:
     for ax in (loss_ax, success_ax):
         ax.grid(alpha=0.3)
     success_ax.legend(fontsize=7)
-    fig.tight_layout()
-    fig.savefig(path, dpi=110)
-    plt.close(fig)
+    _save(plt, fig, path)
