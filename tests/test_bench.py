@@ -190,6 +190,7 @@ def test_presets_load_and_say_what_the_issue_asks():
             "unknown policy key 'horizn'",
         ),  # fmt: skip
         ('tasks = ["metaworld/reach"]\n[train]\nlr = -1', "lr > 0"),
+        ('tasks = ["metaworld/reach"]\n[eval]\nepisodes = "x"', "episodes must be int, got 'x'"),
         ("tasks = [", "not valid TOML"),
     ],
 )

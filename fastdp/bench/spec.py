@@ -205,10 +205,29 @@ def _section(cls, data, where: str):
     if unknown:
         raise FastDPError(f"unknown key {unknown[0]!r} in {where}; known: {', '.join(known)}")
     values = {k: tuple(v) if isinstance(v, list) else v for k, v in data.items()}
+    _check_scalar_types(cls, values, where)
     try:
         return cls(**values)
     except TypeError as exc:
         raise FastDPError(f"{where}: {exc}") from exc
+
+
+_SCALARS = {"int": (int,), "float": (int, float), "bool": (bool,), "str": (str,)}
+
+
+def _check_scalar_types(cls, values: dict, where: str) -> None:
+    """One clear line for a scalar field given a value of another type (`episodes = "x"`);
+    fields of other types (tuples, tables) are checked where they are used."""
+    for f in dataclasses.fields(cls):
+        parts = [part.strip() for part in str(f.type).split("|")]
+        if f.name not in values or not set(parts) <= {*_SCALARS, "None"}:
+            continue
+        value = values[f.name]
+        if value is None and "None" in parts:
+            continue
+        allowed = tuple(t for part in parts if part in _SCALARS for t in _SCALARS[part])
+        if not isinstance(value, allowed) or (isinstance(value, bool) and bool not in allowed):
+            raise FastDPError(f"{where}: {f.name} must be {' or '.join(parts)}, got {value!r}")
 
 
 def spec_from_dict(data: dict, source: str = "spec") -> BenchSpec:
