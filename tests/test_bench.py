@@ -148,15 +148,20 @@ def test_forward_process_start_matches_the_noise_to_the_start_timestep():
     runner = chunk_policy(policy, parse_setting("warm-history-5~0.5"), "cpu").policy
     k = runner.warmup_start_timestep
     abar = float(runner.scheduler._abar[k])
-    assert k == 50 and runner.config.warmup_std == pytest.approx(math.sqrt((1 - abar) / abar))
+    assert k == 50 and runner.warmup_noise_std == pytest.approx(math.sqrt((1 - abar) / abar))
     same_noise = chunk_policy(policy, parse_setting("warm-history-5@0.5"), "cpu").policy
-    assert same_noise.config.warmup_std == policy.config.warmup_std  # @: the policy's own noise
+    assert same_noise.warmup_noise_std == 0.1  # @: the paper's small noise
+    paper = chunk_policy(policy, parse_setting("warm-history-5"), "cpu").policy
+    assert (paper.warmup_start_timestep, paper.warmup_noise_std) == (5, 0.1)
 
 
 def test_setting_grammar_rejects():
     with pytest.raises(FastDPError, match="unknown setting 'warm-5'"):
         parse_setting("warm-5")
     assert training_setting({"warmup": True, "warmup_steps": 5}) == "warm-history-5"
+    from fastdp.policy.config import PolicyConfig
+
+    assert training_setting(PolicyConfig().to_dict()) == "warm-history-5~0.3"
     assert training_setting({"warmup": False, "num_inference_steps": 10}) == "cold-10"
 
 

@@ -330,20 +330,32 @@ def test_eval_cli_cold_steps_sets_the_cold_ddim_steps(tmp_path):
     )
 
 
-def test_eval_cli_forward_noise_start(tmp_path):
-    import math
-
+def test_eval_cli_warm_start_options(tmp_path):
     from typer.testing import CliRunner
 
     from fastdp.cli.main import app
     from fastdp.policy import FastDPPolicy
 
     ckpt = tiny_checkpoint(tmp_path / "ckpt")
-    args = ["eval", str(ckpt), "--episodes", "1", "--steps", "8", "--warmup-start", "0.5"]
-    done = CliRunner().invoke(app, [*args, "--forward-noise", "--out", str(tmp_path / "fwd")])
-    assert done.exit_code == 0, done.output
-    policy = json.loads((tmp_path / "fwd" / "results.json").read_text())["policy"]
     scheduler = FastDPPolicy.from_pretrained(ckpt).scheduler
-    abar = float(scheduler._abar[scheduler.start_timestep("0.5", 0.0)])
-    assert policy["warmup_start"] == "0.5"
-    assert policy["warmup_std"] == pytest.approx(math.sqrt((1 - abar) / abar))
+    args = ["eval", str(ckpt), "--episodes", "1", "--steps", "8"]
+
+    def used(*flags, name):
+        done = CliRunner().invoke(app, [*args, *flags, "--out", str(tmp_path / name)])
+        assert done.exit_code == 0, done.output
+        assert "denoising" in done.output and "warm: history prior" in done.output
+        return json.loads((tmp_path / name / "results.json").read_text())["policy"]
+
+    forward = used("--warmup-start", "0.5", "--warmup-noise", "forward", name="fwd")
+    assert forward["warmup_start"] == "0.5" and forward["warmup_start_timestep"] == 50
+    assert forward["warmup_std"] == pytest.approx(scheduler.forward_std(50))
+    paper = used("--warmup-start", "matched", name="paper")  # the trained forward noise -> 0.1
+    assert (paper["warmup_start_timestep"], paper["warmup_std"]) == (5, 0.1)
+    fixed = used("--warmup-noise", "0.2", name="fixed")  # start as trained: 0.3
+    assert (fixed["warmup_start_timestep"], fixed["warmup_std"]) == (30, 0.2)
+    for bad in (
+        ["--warmup-noise", "loud"],
+        ["--warmup-start", "matched", "--warmup-noise", "forward"],
+    ):
+        refused = CliRunner().invoke(app, [*args, *bad])
+        assert isinstance(refused.exception, FastDPError)  # fastdp main turns it into exit 2

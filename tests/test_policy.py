@@ -217,17 +217,23 @@ class Recorder:
         self.encoder_calls += 1
 
 
-def test_warm_start_begins_at_the_matched_timestep_around_the_prior():
+def test_default_warm_start_is_a_forward_process_sample_of_the_prior_at_k30():
+    """The default chosen from benchmarks/results/warmup (docs/evaluation.md): history prior,
+    start at 0.3 of the schedule, noise of that timestep, 5 DDIM steps; first chunk cold, 10."""
     cfg = PolicyConfig(**TINY)
+    assert (cfg.warmup, cfg.warmup_prior, cfg.warmup_start, cfg.warmup_std) == (
+        True, "history", "0.3", None
+    )  # fmt: skip
+    assert (cfg.warmup_steps, cfg.num_inference_steps) == (5, 10)
     norm = make_normalizer()
     policy = FastDPPolicy(cfg, norm).eval()
     record = Recorder(policy)
     obs, noise = make_obs(2, cfg), torch.randn(2, cfg.horizon, cfg.action_dim)
     prior = torch.rand(2, cfg.horizon, cfg.action_dim) * 4 - 2  # environment units
     policy.predict_action(obs, warm_start=prior, noise=noise)
-    k = policy.scheduler.matched_timestep(cfg.warmup_std)
-    abar = policy.scheduler.alphas_cumprod[k]
-    expected = abar.sqrt() * (norm.normalize("action", prior) + cfg.warmup_std * noise)
+    abar = policy.scheduler.alphas_cumprod[30]
+    expected = abar.sqrt() * norm.normalize("action", prior) + (1 - abar).sqrt() * noise
+    assert policy.warmup_start_timestep == 30
     torch.testing.assert_close(record.inputs[0], expected)
     assert len(record.inputs) == cfg.warmup_steps and record.encoder_calls == 1
 
@@ -237,8 +243,25 @@ def test_warm_start_begins_at_the_matched_timestep_around_the_prior():
     record.inputs.clear()
     policy.predict_action(obs, warm_start=prior, noise=noise, warmup_steps=3, num_steps=4)
     assert len(record.inputs) == 3
+
+
+def test_papers_warm_start_begins_at_the_matched_timestep_around_the_prior():
+    cfg = PolicyConfig(**TINY, warmup_start="matched", warmup_std=0.1)
+    norm = make_normalizer()
+    policy = FastDPPolicy(cfg, norm).eval()
+    record = Recorder(policy)
+    obs, noise = make_obs(2, cfg), torch.randn(2, cfg.horizon, cfg.action_dim)
+    prior = torch.rand(2, cfg.horizon, cfg.action_dim) * 4 - 2
+    policy.predict_action(obs, warm_start=prior, noise=noise)
+    k = policy.scheduler.matched_timestep(0.1)
+    abar = policy.scheduler.alphas_cumprod[k]
+    expected = abar.sqrt() * (norm.normalize("action", prior) + 0.1 * noise)
+    assert k == 5
+    torch.testing.assert_close(record.inputs[0], expected)
     fraction = FastDPPolicy(dataclasses.replace(cfg, warmup_start="0.3"), norm)
-    assert fraction.warmup_start_timestep == 30
+    assert fraction.warmup_start_timestep == 30 and fraction.warmup_noise_std == 0.1
+    with pytest.raises(FastDPError, match="matched' needs a numeric warmup_std"):
+        FastDPPolicy(dataclasses.replace(cfg, warmup_std=None), norm)
 
 
 def test_mixed_batch_rows_match_their_own_warm_or_cold_run():

@@ -1,9 +1,9 @@
 """Inference settings: the `cold-N` / `warm-<prior>-N[@F]` grammar and each one's runner callable.
 
     cold-N                 pure noise, N DDIM steps
-    warm-<prior>-N         from the prior chunk (history | plan), N steps from the matched timestep
-    warm-<prior>-N@F       the same from schedule fraction F (e.g. warm-history-5@0.3), with the
-                           policy's warmup_std noise around the prior
+    warm-<prior>-N         from the prior chunk (history | plan) with the paper's small noise (std
+                           0.1), N steps from the timestep matched to it (k = 5): the paper's start
+    warm-<prior>-N@F       the same noise, from schedule fraction F (e.g. warm-history-5@0.3)
     warm-<prior>-N~F       from fraction F as a forward-process sample of the prior: the noise
                            std is the one timestep F*100 has, sqrt((1 - abar_k) / abar_k) (SDEdit)
     warm-random-N          control: a prior drawn uniformly in the action range, N steps
@@ -70,11 +70,14 @@ def setting_fields(cell: dict) -> dict:
 
 
 def training_setting(policy_config: dict) -> str:
-    """The setting the evaluations during training used: the policy config's own inference."""
+    """The setting the evaluations during training used: the policy config's own inference
+    (a key missing from an old config.json means what the code that wrote it did: the paper's)."""
     if policy_config.get("warmup", True):
         prior = policy_config.get("warmup_prior", "history")
         start = policy_config.get("warmup_start", "matched")
         name = f"warm-{prior}-{policy_config.get('warmup_steps', 5)}"
+        if policy_config.get("warmup_std", 0.1) is None:
+            return f"{name}~{start}"
         return name if start == "matched" else f"{name}@{start}"
     return f"cold-{policy_config.get('num_inference_steps', 10)}"
 
@@ -109,9 +112,13 @@ def random_prior(noise: np.ndarray, low, high) -> np.ndarray:
 def chunk_policy(policy, setting: Setting, device: str):
     """The runner callable for one setting (the policy rebuilt when the start point changes)."""
     from fastdp.policy import TorchChunkPolicy
+    from fastdp.policy.config import PAPER_WARMUP_STD
 
-    if setting.warm and (setting.start != policy.config.warmup_start or setting.forward):
-        policy = policy.with_warm_start(setting.start, setting.forward).to(device)
+    cfg = policy.config
+
+    std = None if setting.forward else PAPER_WARMUP_STD
+    if setting.warm and (setting.start, std) != (cfg.warmup_start, cfg.warmup_std):
+        policy = policy.with_warm_start(setting.start, std).to(device)
     if not setting.warm:
         return TorchChunkPolicy(policy, device=device, warmup=False, num_steps=setting.steps)
     runner = TorchChunkPolicy(policy, device=device, warmup=True, warmup_steps=setting.steps)

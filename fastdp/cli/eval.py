@@ -24,8 +24,8 @@ def _load_torch_policy(
 
     run_config = read_run_config(path)
     policy = FastDPPolicy.from_pretrained(path, device=device)
-    if start is not None and start != (policy.config.warmup_start, False):
-        policy = policy.with_warm_start(*start)  # (start, forward-process noise)
+    if start is not None:
+        policy = policy.with_warm_start(*_warm_start(policy.config, *start))
     chunk_policy = TorchChunkPolicy(
         policy, device=device, warmup=warmup, warmup_steps=warmup_steps, num_steps=cold_steps
     )
@@ -36,6 +36,27 @@ def _load_torch_policy(
     if camera:
         shapes["camera"] = camera
     return chunk_policy, shapes, run_config.get("task")
+
+
+def _warm_start(config, start: str | None, noise: str | None) -> tuple[str, float | None]:
+    """(warmup_start, warmup_std) from --warmup-start / --warmup-noise over the trained ones."""
+    from fastdp.policy.config import PAPER_WARMUP_STD
+
+    start = start or config.warmup_start
+    if noise is None:  # the trained noise, or the paper's where a matched start needs a number
+        std = config.warmup_std
+        return start, PAPER_WARMUP_STD if std is None and start == "matched" else std
+    if noise == "forward":
+        if start == "matched":
+            raise FastDPError("--warmup-noise forward needs a --warmup-start fraction, not matched")
+        return start, None
+    try:
+        std = float(noise)
+    except ValueError:
+        std = -1.0
+    if not std >= 0:
+        raise FastDPError(f"--warmup-noise must be forward or a std >= 0, not {noise!r}")
+    return start, std
 
 
 def _dataset_camera(dataset: str | None) -> str | None:
@@ -96,6 +117,8 @@ def _write_recording(recorder, path: Path, console: Console) -> None:
 
 
 def _print_summary(console: Console, results: dict, out: Path) -> None:
+    from fastdp.rollout.evaluate import describe_inference
+
     lat = results["latency_ms"]
     table = Table(title=f"fastdp eval: {results['task']}", show_header=False)
     table.add_column(style="bold")
@@ -106,6 +129,7 @@ def _print_summary(console: Console, results: dict, out: Path) -> None:
         f"{results['success_rate']:.0%}  ({results['n_success']}/{results['episodes']}, "
         f"95% CI {lo:.0%}-{hi:.0%})",
     )
+    table.add_row("denoising", describe_inference(results["policy"]))
     steps = results["mean_steps_to_success"]
     table.add_row("steps to success", "-" if steps is None else f"{steps:.1f}")
     table.add_row("mean return", f"{results['mean_return']:.1f}")
@@ -154,14 +178,16 @@ def eval_command(
     warmup_start: str = typer.Option(
         None,
         "--warmup-start",
-        help="Where warm chunks start: matched (the paper's: the timestep whose noise level is "
-        "--warmup-std's) or a schedule fraction such as 0.5. (default: as trained)",
+        help="Where warm chunks start: a schedule fraction (0.3, the default of new runs: k = 30 "
+        "of 100) or matched (the paper's: the timestep whose noise level is --warmup-noise's). "
+        "(default: as trained)",
     ),
-    forward_noise: bool = typer.Option(
-        False,
-        "--forward-noise",
-        help="Start warm chunks from a forward-process sample of the prior at --warmup-start (the "
-        "noise of that timestep, SDEdit) instead of --warmup-std's small noise.",
+    warmup_noise: str = typer.Option(
+        None,
+        "--warmup-noise",
+        help="Noise around the prior: forward (the noise of the start timestep, so the start is a "
+        "forward-process sample of the prior; the default of new runs) or a std such as 0.1 (the "
+        "paper's). (default: as trained)",
     ),
     cold_steps: int = typer.Option(
         None,
@@ -200,10 +226,10 @@ def eval_command(
     if cold_steps is not None and (cold_steps < 1 or onnx is not None):
         raise FastDPError("--cold-steps must be >= 1, and is fixed in an exported graph")
     start = None
-    if warmup_start is not None or forward_noise:
+    if warmup_start is not None or warmup_noise is not None:
         if onnx is not None:
             raise FastDPError("the warm start is fixed in an exported graph; re-export instead")
-        start = (warmup_start or "matched", forward_noise)
+        start = (warmup_start, warmup_noise)
     if onnx is not None:
         policy, shapes, trained_task = _load_onnx_policy(onnx, threads, warmup, warmup_steps, prior)
         default_out = onnx.with_name(onnx.stem + "_eval")

@@ -215,6 +215,9 @@ class OnnxPolicy:
         self.num_steps = int(meta["steps"])
         self.warmup_steps = int(meta["warmup_steps"])
         self.warmup_prior = meta["warmup_prior"]
+        self.warmup_start = meta.get("warmup_start", "matched")
+        self.warmup_start_timestep = int(meta.get("warmup_start_timestep", -1))
+        self.warmup_std = float(meta.get("warmup_std", "nan"))
         exported_warm = meta["warmup"] == "true"
         if warmup and not exported_warm:
             raise FastDPError(f"{self.path} was exported without a warm-start graph (--no-warmup)")

@@ -19,8 +19,8 @@ from fastdp.export.forms import for_export
 class ChunkGraph(nn.Module):
     """Traceable: (point_cloud, agent_pos, noise[, prior]) in env units -> actions (B, T_p, A).
 
-    warm=False: DDIM over `timesteps` from the noise; warm=True: from
-    sqrt(abar_k) (prior + warmup_std noise) at k = timesteps[0], as `FastDPPolicy.predict_action`.
+    warm=False: DDIM over `timesteps` from the noise; warm=True: from sqrt(abar_k) (prior + std
+    noise) at k = timesteps[0], std = policy.warmup_noise_std, as `FastDPPolicy.predict_action`.
     """
 
     def __init__(self, policy, timesteps: list[int], warm: bool, fused_scan: bool = False):

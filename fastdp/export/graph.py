@@ -172,7 +172,8 @@ def _metadata(policy, task, cold_steps, warmup, warm_steps, opset, fused_scan) -
         "warmup": "true" if warmup else "false",
         "warmup_steps": len(warm_steps),
         "warmup_timesteps": ",".join(map(str, warm_steps)),
-        "warmup_std": cfg.warmup_std,
+        "warmup_std": policy.warmup_noise_std,  # the resolved noise around the prior
+        "warmup_noise": "forward" if cfg.warmup_std is None else "fixed",
         "warmup_prior": cfg.warmup_prior,
         "warmup_start": cfg.warmup_start,
         "warmup_start_timestep": start,

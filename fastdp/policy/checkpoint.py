@@ -16,7 +16,7 @@ import torch
 from fastdp import __version__
 from fastdp.data.normalizer import LimitsNormalizer
 from fastdp.errors import FastDPError
-from fastdp.policy.config import PolicyConfig
+from fastdp.policy.config import PolicyConfig, saved_policy_fields
 
 CONFIG_FILE = "config.json"
 MODEL_FILE = "model.safetensors"
@@ -128,7 +128,7 @@ def read_checkpoint(path, use_ema: bool = True, backbone: str | None = None) -> 
     backbone: when given, FastDPError unless the checkpoint's backbone is this one.
     """
     directory = resolve_checkpoint(path)
-    config = PolicyConfig.from_dict(read_run_config(directory)["policy"])
+    config = PolicyConfig.from_dict(saved_policy_fields(read_run_config(directory)["policy"]))
     if backbone is not None and config.backbone != backbone:
         raise FastDPError(
             f"checkpoint {directory} has a {config.backbone} backbone, not the requested {backbone}"

@@ -41,12 +41,12 @@ class PolicyConfig:
     beta_schedule: str = "squaredcos_cap_v2"
     clip_sample: bool = True
     prediction_type: str = "sample"  # or "epsilon"
-    # historical-action warm-up (paper section 4.3)
+    # historical-action warm-up (paper section 4.3; our default start: docs/evaluation.md)
     warmup: bool = True
-    warmup_std: float = 0.1
-    warmup_steps: int = 5
+    warmup_std: float | None = None  # noise around the prior; None: the forward-process noise
+    warmup_steps: int = 5  # of the start timestep, so that x_k is a sample of q(x_k | prior)
     warmup_prior: str = "history"  # "history" (executed actions t-T_p..t-1) or "plan"
-    warmup_start: str = "matched"  # "matched" or a schedule fraction such as "0.3"
+    warmup_start: str = "0.3"  # a schedule fraction, or "matched" (the paper's: k set by the std)
     condition_on_prior: bool = False
     prior_dropout: float = 0.3  # with condition_on_prior: share of training samples without a prior
 
@@ -68,5 +68,12 @@ def config_from_dict(cls, data: dict, kind: str):
     return cls(**{k: tuple(v) if isinstance(v, list) else v for k, v in data.items()})
 
 
+def saved_policy_fields(data: dict) -> dict:
+    """A saved config.json's policy dict, with the start the code that wrote it used where it
+    predates the warmup_start key: the paper's, k matched to std 0.1 (not today's default)."""
+    return {"warmup_start": "matched", "warmup_std": PAPER_WARMUP_STD, **data}
+
+
+PAPER_WARMUP_STD = 0.1  # the paper's noise around the prior (with start "matched": k = 5 of 100)
 BACKBONES = ("mamba", "unet")  # FastDP's Mamba denoiser, DP3's ConditionalUnet1D
 UNET_SMALL_DOWN_DIMS = (184, 368, 736)  # 35.7M params with Meta-World shapes (paper: 35.51M)

@@ -1,10 +1,12 @@
 """FastDPPolicy (encoder + denoiser + DDIM, normalization inside) and the runner callable.
 
 Warm-up (paper section 4.3): with a prior chunk the reverse process starts at timestep k from
-x_k = sqrt(abar_k) * (prior + warmup_std * noise) in normalized action space and runs warmup_steps
+x_k = sqrt(abar_k) * (prior + std * noise) in normalized action space and runs warmup_steps
 DDIM steps from k down to 0; without one it starts from pure noise at the top of the schedule and
-runs num_inference_steps. k is "matched" (the timestep whose sqrt((1 - abar) / abar) is closest to
-warmup_std, so that x_k is a proper sample of q(x_k | prior)) or a fraction of the schedule.
+runs num_inference_steps. k is a fraction of the schedule (default 0.3: k = 30) or "matched" (the
+paper's: the timestep whose sqrt((1 - abar) / abar) is closest to warmup_std). std is warmup_std,
+or with warmup_std None the forward-process noise of k, sqrt((1 - abar_k) / abar_k), so that x_k is
+a sample of q(x_k | prior) (the default; docs/evaluation.md has the measurements behind it).
 """
 
 from __future__ import annotations
@@ -38,6 +40,10 @@ def validate_config(config: PolicyConfig) -> None:
         raise FastDPError(f"use_rgb needs point_dim 6 (xyz + rgb), got {config.point_dim}")
     if not 0.0 <= config.prior_dropout <= 1.0:
         raise FastDPError(f"prior_dropout must be in [0, 1], got {config.prior_dropout}")
+    if config.warmup_std is not None and not config.warmup_std >= 0:
+        raise FastDPError(f"warmup_std must be >= 0 or null (forward), got {config.warmup_std}")
+    if config.warmup_start == "matched" and config.warmup_std is None:
+        raise FastDPError("warmup_start 'matched' needs a numeric warmup_std (the paper's: 0.1)")
     if config.backbone == "unet":
         check_unet_horizon(config.horizon, config.unet_down_dims)
 
@@ -104,6 +110,11 @@ class FastDPPolicy(nn.Module):
         self.warmup_start_timestep = self.scheduler.start_timestep(
             config.warmup_start, config.warmup_std
         )
+        self.warmup_noise_std = (
+            self.scheduler.forward_std(self.warmup_start_timestep)
+            if config.warmup_std is None
+            else float(config.warmup_std)
+        )
 
     # ---- shared pieces (predict_action and the ONNX export run these) -------------------------
     def encode_observation(self, point_cloud: torch.Tensor, agent_pos: torch.Tensor):
@@ -135,9 +146,10 @@ class FastDPPolicy(nn.Module):
         return torch.cat([features, embedding], dim=-1)
 
     def warm_start(self, prior: torch.Tensor, noise: torch.Tensor) -> torch.Tensor:
-        """x_k = sqrt(abar_k) (prior + warmup_std noise), k = warmup_start_timestep; normalized."""
+        """x_k = sqrt(abar_k) (prior + std noise), k = warmup_start_timestep, std =
+        warmup_noise_std; normalized."""
         abar = self.scheduler._abar[self.warmup_start_timestep]
-        return math.sqrt(abar) * (prior + self.config.warmup_std * noise)
+        return math.sqrt(abar) * (prior + self.warmup_noise_std * noise)
 
     def sample(self, x: torch.Tensor, timesteps: list[int], cond: torch.Tensor) -> torch.Tensor:
         """DDIM over the given timesteps from x (normalized, at timesteps[0]) to the clean chunk."""
@@ -236,14 +248,13 @@ class FastDPPolicy(nn.Module):
             actions[rows] = self.sample(noise[rows], cold_timesteps, cond[rows])
         return self.normalizer.unnormalize("action", actions)
 
-    def with_warm_start(self, start: str, forward: bool = False) -> FastDPPolicy:
+    def with_warm_start(self, start: str, std: float | None) -> FastDPPolicy:
         """A copy of this policy whose warm chunks start at `start` ("matched" or a schedule
-        fraction such as "0.5"); forward: with the noise of that timestep, std = sqrt((1 - abar_k)
-        / abar_k), so that x_k is a forward-process sample q(x_k | prior) (SDEdit's start)."""
-        config = dataclasses.replace(self.config, warmup_start=start)
-        if forward:
-            abar = float(self.scheduler._abar[self.scheduler.start_timestep(start, 0.0)])
-            config = dataclasses.replace(config, warmup_std=math.sqrt((1 - abar) / abar))
+        fraction such as "0.5") with noise std around the prior; std None: the noise of that
+        timestep, sqrt((1 - abar_k) / abar_k), so that x_k is a forward-process sample
+        q(x_k | prior) (SDEdit's start)."""
+        config = dataclasses.replace(self.config, warmup_start=start, warmup_std=std)
+        validate_config(config)
         policy = FastDPPolicy(config, self.normalizer)
         policy.load_state_dict(self.state_dict())
         return policy.to(next(self.parameters()).device).eval()
@@ -301,7 +312,8 @@ class TorchChunkPolicy:
         self.action_dim = cfg.action_dim
         self.warmup = cfg.warmup if warmup is None else bool(warmup)
         self.warmup_prior = cfg.warmup_prior
-        self.warmup_start, self.warmup_std = cfg.warmup_start, cfg.warmup_std
+        self.warmup_start, self.warmup_std = cfg.warmup_start, policy.warmup_noise_std
+        self.warmup_start_timestep = policy.warmup_start_timestep
         self.warmup_steps = warmup_steps or cfg.warmup_steps
         self.num_steps = num_steps or cfg.num_inference_steps
         self._uses_prior = self.warmup or cfg.condition_on_prior

@@ -89,9 +89,17 @@ class DDIMScheduler:
         ratio = ((1 - abar) / abar).sqrt()
         return int((ratio - std).abs().argmin())
 
-    def start_timestep(self, start: str, std: float) -> int:
-        """Warm-start timestep k: "matched" or a fraction of the schedule such as "0.3"."""
+    def forward_std(self, timestep: int) -> float:
+        """sqrt((1 - abar_k) / abar_k): the noise around the prior that makes
+        sqrt(abar_k) (prior + std noise) a forward-process sample q(x_k | prior)."""
+        abar = float(self._abar[timestep])
+        return math.sqrt((1 - abar) / abar)
+
+    def start_timestep(self, start: str, std: float | None) -> int:
+        """Warm-start timestep k: "matched" (to a numeric std) or a fraction such as "0.3"."""
         if start == "matched":
+            if std is None:
+                raise FastDPError("warmup_start 'matched' needs a numeric warmup_std (e.g. 0.1)")
             return self.matched_timestep(std)
         try:
             fraction = float(start)

@@ -78,9 +78,23 @@ def _mean_defined(values: list[float | None]) -> float | None:
 
 def _policy_description(policy) -> dict:
     names = ["n_obs_steps", "horizon", "n_action_steps", "warmup", "warmup_prior", "warmup_steps"]
-    names += ["num_steps", "warmup_start", "warmup_std"]
+    names += ["num_steps", "warmup_start", "warmup_std", "warmup_start_timestep"]
     kinds = int | float | str
     return {k: getattr(policy, k) for k in names if isinstance(getattr(policy, k, None), kinds)}
+
+
+def describe_inference(policy: dict) -> str:
+    """One line saying how chunks were denoised, from results.json's "policy" entry."""
+    cold = f"{policy.get('num_steps', '?')} DDIM steps from noise"
+    if not policy.get("warmup"):
+        return f"cold: {cold}"
+    k, std = policy.get("warmup_start_timestep"), policy.get("warmup_std")
+    where = f"k={k}" if k is not None else policy.get("warmup_start", "?")
+    noise = f", noise std {std:.2f}" if isinstance(std, float) else ""
+    return (
+        f"warm: {policy.get('warmup_prior', '?')} prior, {policy.get('warmup_steps', '?')} DDIM "
+        f"steps from {where} (start {policy.get('warmup_start', '?')}{noise}); first chunk {cold}"
+    )
 
 
 def evaluate(
