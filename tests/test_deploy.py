@@ -9,6 +9,7 @@ import subprocess
 import sys
 import textwrap
 import threading
+from pathlib import Path
 
 import numpy as np
 import onnx
@@ -51,14 +52,24 @@ def _shrunk_cases(model: onnx.ModelProto):
                     yield node.name, node.op_type, name
 
 
-def test_each_shrunk_weight_of_each_custom_op_is_refused(fused, tmp_path):
+LEGACY_FUSED = Path(__file__).parent / "data" / "legacy" / "mamba-fused" / "policy.onnx"
+
+
+@pytest.mark.parametrize("export", ["today", "legacy"])
+def test_each_shrunk_weight_of_each_custom_op_is_refused(export, fused, tmp_path):
     """The issue's report: shrink one weight of a fused export (its last axis to 1 value, eps to
-    none) and the file is refused with the op and node named, never a NaN or an action."""
+    none) and the file is refused with the op and node named, never a NaN or an action. Today's
+    exports use FiLMMambaLayer; older ones (tests/data/legacy) MambaInner, still registered."""
     path, inputs, _, _ = fused
+    if export == "legacy":
+        path = LEGACY_FUSED
+        with np.load(path.parent / "io.npz") as data:
+            inputs = dict(data)
     model = onnx.load(str(path))
     cases = list(_shrunk_cases(model))
     ops = {op for _, op, _ in cases}
-    assert ops == {"MambaInner", "PointNormRelu", "PointNormMaxRelu"} and len(cases) >= 20
+    layer_op = "FiLMMambaLayer" if export == "today" else "MambaInner"
+    assert ops == {layer_op, "PointNormRelu", "PointNormMaxRelu"} and len(cases) >= 20
     for node_name, op, name in cases:
         edited = onnx.load(str(path))
         tensor = next(t for t in edited.graph.initializer if t.name == name)
@@ -80,7 +91,7 @@ FUZZ = textwrap.dedent(
     import numpy as np, onnxruntime as ort
     from onnx import TensorProto, helper
     from fastdp.deploy.ops import DOMAIN, library_path
-    ARITY = {"MambaInner": 8, "PointNormRelu": 5, "PointNormMaxRelu": 5}
+    ARITY = {"MambaInner": 8, "PointNormRelu": 5, "PointNormMaxRelu": 5, "FiLMMambaLayer": 15}
     rng = np.random.default_rng(0)
     options = ort.SessionOptions()
     options.register_custom_ops_library(str(library_path()))
@@ -161,9 +172,10 @@ def test_non_finite_inputs_and_actions_are_refused(fused, tmp_path):
         bad[key].flat[3] = np.nan if key != "noise" else np.inf
         with pytest.raises(OnnxInputError, match="NaN or inf"):
             policy(_obs(bad), bad["prior"], bad["noise"])
-    # a file whose weights make NaN (the skip weight D of one Mamba block): an error, no action
+    # a file whose weights make NaN (the skip weight D of one Mamba layer): an error, no action
     model = onnx.load(str(path))
-    name = next(n for _, op, n in _shrunk_cases(model) if op == "MambaInner" and "D" in n[-3:])
+    layer = next(n for n in model.graph.node if n.op_type == "FiLMMambaLayer")
+    name = layer.input[13]  # D
     tensor = next(t for t in model.graph.initializer if t.name == name)
     value = numpy_helper.to_array(tensor).copy()
     value[0] = np.nan

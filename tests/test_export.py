@@ -459,6 +459,70 @@ def test_fused_mamba_op_equals_the_mamba_block(batch, d_model):
     np.testing.assert_allclose(got, expected, rtol=1e-4, atol=1e-5 * np.abs(expected).max())
 
 
+def _film_mamba_layer_case(batch: int, d_model: int, length: int):
+    """A FiLMMambaLayer with trained-looking weights, an input, a FiLM, the layer's output and the
+    `ai.fastdp::FiLMMambaLayer` node's inputs (from its export form)."""
+    from fastdp.export.forms import FusedFiLMMambaLayer, FusedMambaBlock, _as, _copy_tree
+    from fastdp.policy.mamba import FiLMMambaLayer
+
+    torch.manual_seed(d_model + length)
+    layer = FiLMMambaLayer(d_model, cond_dim=8, d_state=16, d_conv=4, expand=2).eval()
+    with torch.no_grad():
+        for param in layer.parameters():
+            param.add_(torch.randn_like(param) * 0.1)
+        layer.mixer.dt_proj.bias[:5] = torch.tensor([30.0, 20.5, 19.5, -14.0, -25.0])
+        layer.mixer.A_log.add_(torch.randn_like(layer.mixer.A_log))
+        layer.mixer.in_proj.weight.mul_(4.0)
+        x = torch.randn(batch, length, d_model)
+        scale, shift = layer.film_params(torch.randn(batch, 8))  # each (B, 1, H)
+        expected = layer(x, (scale, shift)).numpy()
+        form = _copy_tree(layer)
+        _as(form.mixer, FusedMambaBlock, length)
+        _as(form, FusedFiLMMambaLayer)
+        m = form.mixer
+        inputs = {
+            "x": x, "scale": scale, "shift": shift, "norm_w": layer.norm.weight,
+            "norm_b": layer.norm.bias, "eps": form.eps, "in_proj_p": form.in_proj_p,
+            "conv_w": m.conv_t, "conv_b": m.conv1d.bias, "x_proj_p": form.x_proj_p,
+            "dt_proj_t": m.dt_proj_t, "dt_bias": m.dt_proj.bias, "A2": m.A2, "D": m.D,
+            "out_proj_p": form.out_proj_p,
+        }  # fmt: skip
+    inputs = {k: np.ascontiguousarray(v.detach().numpy(), np.float32) for k, v in inputs.items()}
+    return inputs, expected
+
+
+# d_model 20: H, 2D = 80, R + 2N = 34 not whole panels of 16; 7 tokens: not whole 4-row tiles
+@pytest.mark.parametrize("batch, d_model, length", [(1, 32, 8), (3, 20, 7)])
+def test_fused_film_mamba_layer_op_equals_the_layer(batch, d_model, length):
+    """The whole layer as one op (FiLM, LayerNorm, in_proj, MambaInner, out_proj, residual) is
+    FiLMMambaLayer.forward, with deltas in both softplus branches and gates in both silu tails."""
+    inputs, expected = _film_mamba_layer_case(batch, d_model, length)
+    session = _custom_op_session("FiLMMambaLayer", {k: v.shape for k, v in inputs.items()})
+    got = session.run(None, inputs)[0]
+    assert got.shape == expected.shape
+    np.testing.assert_allclose(got, expected, rtol=1e-4, atol=1e-5 * np.abs(expected).max())
+
+
+def test_fused_film_mamba_layer_op_refuses_each_shrunk_input():
+    """Each input in turn with its last axis cut to 1 value (eps: none), and A2 > 0 or NaN, which
+    the op's exp2 relies on not to see: refused by the op, naming it, never a result."""
+    from onnxruntime.capi.onnxruntime_pybind11_state import InvalidArgument
+
+    inputs, _ = _film_mamba_layer_case(2, 32, 8)
+    bad_cases = []
+    for name, value in inputs.items():
+        keep = 1 if value.shape[-1] > 1 else 0
+        bad_cases.append({**inputs, name: np.ascontiguousarray(value[..., :keep])})
+    for poison in (0.5, np.nan):
+        A2 = inputs["A2"].copy()
+        A2[3, 5] = poison
+        bad_cases.append({**inputs, "A2": A2})
+    for bad in bad_cases:
+        session = _custom_op_session("FiLMMambaLayer", {k: v.shape for k, v in bad.items()})
+        with pytest.raises(InvalidArgument, match=r"fastdp op FiLMMambaLayer \(node ''\): "):
+            session.run(None, bad)
+
+
 @pytest.mark.parametrize("channels", [64, 20])  # 20: not a full block
 def test_fused_point_norm_ops_equal_layer_norm_relu_and_max(channels):
     rng = np.random.default_rng(channels)

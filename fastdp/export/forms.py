@@ -12,9 +12,11 @@ function as the piece it replaces (the numbers behind each choice are in docs/de
 - FiLM for every (step, layer) comes out of one matmul per chunk: FiLM is linear in
   mish([step_embedding, cond]) = [mish(step_embedding), mish(cond)], and the step-embedding half is
   a constant for a fixed schedule;
-- fused: each Mamba block between in_proj and out_proj is one `ai.fastdp::MambaInner` node, and
-  each point layer's bias + LayerNorm + ReLU (the last one with the max-pool) one `PointNorm*`
-  node (the custom ops of fastdp/deploy/ops/fastdp_ops.c).
+- fused: each FiLM-Mamba layer (FiLM, LayerNorm, in_proj, the Mamba block's inner part, out_proj,
+  residual) is one `ai.fastdp::FiLMMambaLayer` node, and each point layer's bias + LayerNorm +
+  ReLU (the last one with the max-pool) one `PointNorm*` node (the custom ops of
+  fastdp/deploy/ops/fastdp_ops.c). `_FusedMambaInner` (one `MambaInner` node per block, what
+  exports before FiLMMambaLayer used) stays for its tests: the op is registered for old files.
 """
 
 from __future__ import annotations
@@ -28,10 +30,11 @@ from torch import nn
 
 from fastdp.deploy.ops import DOMAIN, OP_TYPE
 from fastdp.policy.encoder import PointMLPLayer
-from fastdp.policy.mamba import FastDPBackbone, MambaBlock
+from fastdp.policy.mamba import FastDPBackbone, FiLMMambaLayer, MambaBlock
 
 SOFTPLUS_LINEAR_ABOVE = 20.0  # as torch.nn.functional.softplus's threshold
 MISH_SATURATES_ABOVE = 20.0  # tanh(softplus(x)) == 1 in float32 beyond this
+PANEL = 16  # columns per panel of the FiLMMambaLayer op's projection weights (kernels.h)
 
 
 def softplus_exp_log(x: torch.Tensor) -> torch.Tensor:
@@ -77,6 +80,23 @@ class _FusedMambaInner(torch.autograd.Function):
         out = g.op(f"{DOMAIN}::{OP_TYPE}", xz, conv_t, conv_b, x_proj, dt_proj_t, dt_bias, A2, D)
         sizes = xz.type().varyingSizes()  # (B, L, 2D) -> (B, L, D)
         return _typed_like(out, xz, [*sizes[:-1], D.type().varyingSizes()[0]])
+
+
+class _FusedFiLMMambaLayer(torch.autograd.Function):
+    """`FiLMMambaLayer.forward` as one `ai.fastdp::FiLMMambaLayer` node when traced; in torch the
+    output is `stock`, the layer's own result (dead code in the graph, as for _FusedMambaInner).
+    Node inputs: x (B, L, H); scale = 1 + FiLM scale, shift (B, 1, H); the LayerNorm's weight,
+    bias (H) and eps (1); in_proj_p; MambaInner's inputs conv_t ... D, but x_proj_p; out_proj_p
+    (in_proj_p, x_proj_p, out_proj_p: the projections' (in, out) weights as `column_panels`)."""
+
+    @staticmethod
+    def forward(ctx, stock, *inputs):
+        return stock
+
+    @staticmethod
+    def symbolic(g, stock, x, *weights):
+        out = g.op(f"{DOMAIN}::FiLMMambaLayer", x, *weights)
+        return _typed_like(out, x, x.type().varyingSizes())
 
 
 class _PointNormRelu(torch.autograd.Function):
@@ -165,6 +185,27 @@ class FusedMambaBlock(ExportMambaBlock):
         )  # fmt: skip
 
 
+class FusedFiLMMambaLayer(FiLMMambaLayer):
+    """The whole layer (FiLM, LayerNorm, in_proj, MambaInner, out_proj, residual) as the
+    `ai.fastdp::FiLMMambaLayer` custom op; its mixer is a FusedMambaBlock (for the layouts)."""
+
+    def _setup(self) -> None:
+        mixer = self.mixer
+        self.register_buffer("eps", torch.tensor([self.norm.eps], dtype=torch.float32))
+        self.register_buffer("in_proj_p", column_panels(mixer.in_proj.weight.detach().T))
+        self.register_buffer("x_proj_p", column_panels(mixer.x_proj.weight.detach().T))
+        self.register_buffer("out_proj_p", column_panels(mixer.out_proj.weight.detach().T))
+
+    def forward(self, x: torch.Tensor, film, A: torch.Tensor | None = None) -> torch.Tensor:
+        scale, shift = film  # each (B, 1, H)
+        m = self.mixer
+        return _FusedFiLMMambaLayer.apply(
+            super().forward(x, film, A), x, scale, shift, self.norm.weight, self.norm.bias,
+            self.eps, self.in_proj_p, m.conv_t, m.conv1d.bias, self.x_proj_p, m.dt_proj_t,
+            m.dt_proj.bias, m.A2, m.D, self.out_proj_p,
+        )  # fmt: skip
+
+
 class ExportFastDPBackbone(FastDPBackbone):
     """FastDPBackbone with FiLM from one matmul per chunk and the head conv as one matmul, for
     the fixed `timesteps` given to `_setup`."""
@@ -210,6 +251,16 @@ class ExportFastDPBackbone(FastDPBackbone):
         # the constant shift matrix gathers every token's window: (B, L K, H) -> (B, L, K H)
         windows = (self.head_shift @ x).reshape(-1, self.horizon, self.head_window)
         return windows @ self.head_weight + self.head_conv.bias
+
+
+def column_panels(weight: torch.Tensor, width: int = PANEL) -> torch.Tensor:
+    """(K, N) -> (ceil(N / width), K, width), zero-padded: the custom op's matmul reads each
+    panel front to back (the layout of kernels.h's matmul_panels)."""
+    k, n = weight.shape
+    panels = -(-n // width)
+    padded = torch.zeros(k, panels * width, dtype=weight.dtype)
+    padded[:, :n] = weight
+    return padded.reshape(k, panels, width).permute(1, 0, 2).contiguous()
 
 
 def _causal_conv_band(conv: nn.Conv1d, length: int) -> torch.Tensor:
@@ -290,6 +341,8 @@ def for_export(policy, timesteps: list[int], fused: bool = False):
         horizon = policy.config.horizon
         for layer in export.model.layers:
             _as(layer.mixer, FusedMambaBlock if fused else ExportMambaBlock, horizon)
+            if fused:
+                _as(layer, FusedFiLMMambaLayer)
         _as(export.model, ExportFastDPBackbone, timesteps, horizon)  # before Mish is swapped
     for parent in export.modules():  # per module: nothing global is patched
         for name, child in list(parent.named_children()):

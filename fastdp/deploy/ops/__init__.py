@@ -1,15 +1,17 @@
-"""The fused Mamba-block custom op for onnxruntime (`fastdp_ops.c`), built on first use; and
-fastdp's cache directory (`fastdp_cache_dir`), where the op library and optimized graphs live.
+"""fastdp's custom ops for onnxruntime (`fastdp_ops.c`, with the kernels of `kernels.h`), built on
+first use; and fastdp's cache directory (`fastdp_cache_dir`), where the op library and optimized
+graphs live.
 
-`fastdp export --fused-scan` writes graphs whose Mamba blocks call one `ai.fastdp::MambaInner`
-node each (causal conv, x/dt projections, selective scan, gate: everything between in_proj and
-out_proj) instead of ~40 stock nodes (docs/deployment.md). onnxruntime runs such a graph once the
-op's shared library is registered with the session: `library_path()` compiles `fastdp_ops.c`
-with the system C compiler (`$CC`, else `cc`) into the cache directory, once per source,
-compiler (path and version) and CPU (its feature flags), and returns the library's path. A fused
-export also carries its stock-op twin (`stock_graph_path`), which `OnnxPolicy` runs when the
-library cannot be built. Standard library only: importing this does
-not import torch.
+`fastdp export --fused-scan` writes graphs whose FiLM-Mamba layers are one
+`ai.fastdp::FiLMMambaLayer` node each (FiLM, LayerNorm, in_proj, causal conv, x/dt projections,
+selective scan, gate, out_proj, residual) instead of ~50 stock nodes, and whose encoder norms are
+`PointNorm*` nodes (docs/deployment.md); exports from before that have one `MambaInner` node per
+Mamba block (everything between in_proj and out_proj), still registered. onnxruntime runs such a
+graph once the ops' shared library is registered with the session: `library_path()` compiles
+`fastdp_ops.c` with the system C compiler (`$CC`, else `cc`) into the cache directory, once per
+source, compiler (path and version) and CPU (its feature flags), and returns the library's path. A
+fused export also carries its stock-op twin (`stock_graph_path`), which `OnnxPolicy` runs when the
+library cannot be built. Standard library only: importing this does not import torch.
 """
 
 from __future__ import annotations
@@ -28,6 +30,7 @@ from fastdp.errors import FastDPError
 DOMAIN = "ai.fastdp"
 OP_TYPE = "MambaInner"
 SOURCE = Path(__file__).with_name("fastdp_ops.c")
+HEADERS = (Path(__file__).with_name("kernels.h"),)  # included by SOURCE: part of the cache key
 # -fno-trapping-math lets gcc vectorize the branch-free exp/log; -fopenmp-simd its `omp simd`
 # reductions (no OpenMP runtime); -march=native because the library
 # is built on the machine that runs it; on x86, full-width AVX-512 where the CPU has it
@@ -86,13 +89,14 @@ def _short_hash(text: bytes) -> str:
 def library_path(cache_dir: str | Path | None = None) -> Path:
     """The compiled custom-op library (built now if this source, compiler and CPU have none).
 
-    The cached file is `libfastdp_ops-<A>-<B>.so`: A hashes the source, the flags, the CPU's
+    The cached file is `libfastdp_ops-<A>-<B>.so`: A hashes the sources, the flags, the CPU's
     features and the compiler's name; B the compiler's path and `--version`. Without the
     compiler (a robot that only runs), any library with the same A serves.
     """
     compiler = os.environ.get("CC", "cc")
     features = " ".join((compiler, *CFLAGS, platform.machine(), _cpu_features())).encode()
-    part_a = _short_hash(SOURCE.read_bytes() + b"\0" + features)
+    sources = b"\0".join(path.read_bytes() for path in (SOURCE, *HEADERS))
+    part_a = _short_hash(sources + b"\0" + features)
     directory = Path(cache_dir) if cache_dir is not None else fastdp_cache_dir("ops")
     compiler_path = shutil.which(compiler)
     if compiler_path is None:  # needed only to build: a cached library runs without one

@@ -1,6 +1,12 @@
-/* fastdp's fused Mamba block: one onnxruntime custom op between in_proj and out_proj.
+/* fastdp's onnxruntime custom ops (domain "ai.fastdp"), float32; the kernels are in kernels.h.
  *
- * Op "MambaInner" in domain "ai.fastdp" (the part of a Mamba block that mamba_ssm's
+ * Op "FiLMMambaLayer" (what `fastdp export --fused-scan` writes): a whole FiLMMambaLayer,
+ *   inputs  x (B, L, H); scale = 1 + FiLM scale, shift (B, 1, H); norm_w, norm_b (H), eps (1);
+ *           in_proj_p, x_proj_p, out_proj_p: the projections' (in, out) weights as column panels
+ *           (ceil(out / 16), in, 16), zero-padded; the other weights as MambaInner's below
+ *   output  h + out_proj(MambaInner(in_proj(LayerNorm(h)))), h = shift + x scale  (B, L, H)
+ *
+ * Op "MambaInner" (exports from before FiLMMambaLayer; still registered) (the part of a Mamba block that mamba_ssm's
  * mamba_inner_fn fuses on GPUs, without the two big projections), float32:
  *   inputs  xz (B, L, 2D)   in_proj output: u | z
  *           conv_w (K, D), conv_b (D)            depthwise causal conv, kernel K, transposed
@@ -15,7 +21,9 @@
  *           y_t = (C_t h_t + Dskip u_t) silu(z_t)       (mamba_ssm.selective_scan_ref's semantics)
  *
  * The stock-op graph spends ~40 nodes and ~10 passes over an (L, N, D) tensor per block on this
- * (docs/deployment.md); here the state (N x D floats) stays in cache, one pass per token. exp2,
+ * (docs/deployment.md); here the state (N x D floats) stays in cache, one pass per token. A2 must
+ * be <= 0 (checked per call): the decays' exp2 relies on it. Also PointNormRelu and
+ * PointNormMaxRelu (the DP3 encoder's norms, below). exp2,
  * log and silu are written out branch-free so that the compiler vectorizes the loops over D;
  * they agree with libm to a few float32 ulps.
  *
@@ -120,200 +128,11 @@ typedef OrtStatus *(*NodeNameFn)(const void *, char *, size_t *);
 /* written once by RegisterCustomOps, before any kernel exists; read-only after */
 static OrtApiTable ort;
 
-/* ---- math: branch-free float32 exp, log, softplus, silu --------------------------------------- */
-
-static inline float as_float(int32_t bits) {
-    float f;
-    memcpy(&f, &bits, sizeof f);
-    return f;
-}
-
-static inline int32_t as_bits(float f) {
-    int32_t bits;
-    memcpy(&bits, &f, sizeof bits);
-    return bits;
-}
-
-/* 2^k e^r for integer-valued k and |r| <= ln2 / 2: e^r from its Taylor series up to r^7
-   (relative error < 1e-8), 2^k from the float's exponent bits (k in [-126, 127]: normal). */
-static inline float scaled_exp(float k, float r) {
-    float p = 1.0f / 5040.0f;
-    p = p * r + 1.0f / 720.0f;
-    p = p * r + 1.0f / 120.0f;
-    p = p * r + 1.0f / 24.0f;
-    p = p * r + 1.0f / 6.0f;
-    p = p * r + 0.5f;
-    p = p * r + 1.0f;
-    p = p * r + 1.0f;
-    return p * as_float(((int32_t)k + 127) << 23);
-}
-
-/* e^x with x clamped to [-87, 88]: k = round(x / ln2), r = x - k ln2. The clamps are written so
-   that NaN lands inside the range (every comparison with NaN is false): k is then always a
-   finite integer and its int conversion defined; a NaN input gives NaN back. */
-static inline float exp_f(float x) {
-    float c = x > -87.0f ? x : -87.0f;
-    c = c < 88.0f ? c : 88.0f;
-    float k = __builtin_floorf(c * 1.44269504f + 0.5f);
-    /* ln2 in two parts, so that r keeps its precision for large k */
-    float e = scaled_exp(k, c - k * 0.693145751953125f - k * 1.428606765330187e-06f);
-    return x == x ? e : x;
-}
-
-/* 2^x for x <= 0 (the decays), clamped to [-126, 127] as exp_f (NaN in, NaN out; a positive x,
-   which only a corrupt A2 gives, grows to inf and is refused by the caller) */
-static inline float exp2_neg_f(float x) {
-    float c = x > -126.0f ? x : -126.0f;
-    c = c < 127.0f ? c : 127.0f;
-    float k = __builtin_floorf(c + 0.5f);
-    float e = scaled_exp(k, (c - k) * 0.693147181f);
-    return x == x ? e : x;
-}
-
-/* log y for normal y >= 1: y = m 2^e with m in [sqrt(1/2), sqrt(2)), and
-   log m = 2 atanh(s), s = (m - 1) / (m + 1), |s| < 0.172, from the series up to s^9. */
-static inline float log_f(float y) {
-    int32_t bits = as_bits(y);
-    float e = (float)((bits >> 23) - 127);
-    float m = as_float((bits & 0x007fffff) | 0x3f800000); /* [1, 2) */
-    int big = m > 1.41421356f;
-    m = big ? m * 0.5f : m;
-    e = big ? e + 1.0f : e;
-    float s = (m - 1.0f) / (m + 1.0f), s2 = s * s;
-    float series = 2.0f / 9.0f;
-    series = series * s2 + 2.0f / 7.0f;
-    series = series * s2 + 2.0f / 5.0f;
-    series = series * s2 + 2.0f / 3.0f;
-    series = series * s2 + 2.0f;
-    return s * series + e * 0.693147181f;
-}
-
-/* softplus as torch: x above 20; else log1p(e^x), with the (1 + w) rounding compensated:
-   log1p(w) = log(1 + w) * w / ((1 + w) - 1), and w itself when 1 + w rounds to 1. */
-static inline float softplus_f(float x) {
-    float w = exp_f(x < 20.0f ? x : 20.0f);
-    float one_plus = 1.0f + w;
-    float denom = one_plus - 1.0f;
-    float log1p = denom == 0.0f ? w : log_f(one_plus) * (w / (denom == 0.0f ? 1.0f : denom));
-    return x > 20.0f ? x : log1p;
-}
-
-static inline float silu_f(float x) { return x / (1.0f + exp_f(-x)); }
-
-/* ---- the block ------------------------------------------------------------------------------ */
-
-enum { BLOCK = 16 }; /* channels per register block: one AVX-512 vector */
-
-typedef struct Shape {
-    int64_t batch, length, dim, kernel, n_state, rank, proj; /* proj = rank + 2 n_state */
-} Shape;
-
-/* channels [0, width) of one token: every state's update, then the output accumulator */
-static inline void scan_block(int64_t width, int64_t dim, int64_t n_state, const float *delta,
-                              const float *drive, const float *A2, const float *bt, const float *ct,
-                              float *restrict h, float *restrict acc) {
-    for (int64_t n = 0; n < n_state; ++n) {
-        const float bn = bt[n], cn = ct[n];
-        const float *restrict an = A2 + n * dim;
-        float *restrict hn = h + n * dim;
-        for (int64_t j = 0; j < width; ++j) {
-            float state = exp2_neg_f(delta[j] * an[j]) * hn[j] + bn * drive[j];
-            hn[j] = state;
-            acc[j] += cn * state;
-        }
-    }
-}
-
-/* sum_d a[d] b[d] in BLOCK partial sums (vectorized), then their total */
-static inline float dot(int64_t n, const float *restrict a, const float *restrict b) {
-    float partial[BLOCK] = {0};
-    int64_t i = 0;
-    for (; i + BLOCK <= n; i += BLOCK)
-        for (int64_t j = 0; j < BLOCK; ++j) partial[j] += a[i + j] * b[i + j];
-    float total = 0.0f;
-    for (; i < n; ++i) total += a[i] * b[i];
-    for (int64_t j = 0; j < BLOCK; ++j) total += partial[j];
-    return total;
-}
-
-/* scratch: u (L D), xdbl (L proj), h (N D), delta, drive, acc (D each) */
-static size_t scratch_floats(const Shape *s) {
-    return (size_t)(s->length * s->dim + s->length * s->proj + s->n_state * s->dim + 3 * s->dim);
-}
-
-static void mamba_inner(const Shape *s, const float *xz, const float *conv_w, const float *conv_b,
-                        const float *x_proj, const float *dt_proj_t, const float *dt_bias,
-                        const float *A2, const float *Dskip, float *y, float *scratch) {
-    const int64_t L = s->length, D = s->dim, K = s->kernel, N = s->n_state, P = s->proj;
-    float *restrict u = scratch, *restrict xdbl = u + L * D, *restrict h = xdbl + L * P;
-    float *restrict delta = h + N * D, *restrict drive = delta + D, *restrict acc = drive + D;
-    for (int64_t b = 0; b < s->batch; ++b) {
-        const float *xzb = xz + b * L * 2 * D;
-        float *yb = y + b * L * D;
-        for (int64_t t = 0; t < L; ++t) { /* causal depthwise conv + silu, x_proj */
-            float *restrict ut = u + t * D, *restrict xt = xdbl + t * P;
-            for (int64_t d = 0; d < D; ++d) ut[d] = conv_b[d];
-            for (int64_t j = 0; j < K; ++j) {
-                int64_t src = t - (K - 1) + j;
-                if (src < 0) continue;
-                const float *restrict w = conv_w + j * D, *restrict x = xzb + src * 2 * D;
-                for (int64_t d = 0; d < D; ++d) ut[d] += w[d] * x[d];
-            }
-            for (int64_t d = 0; d < D; ++d) ut[d] = silu_f(ut[d]);
-            for (int64_t p = 0; p < P; ++p) xt[p] = dot(D, ut, x_proj + p * D);
-        }
-        memset(h, 0, sizeof(float) * (size_t)(N * D));
-        for (int64_t t = 0; t < L; ++t) {
-            const float *ut = u + t * D, *xt = xdbl + t * P, *zt = xzb + t * 2 * D + D;
-            for (int64_t d = 0; d < D; ++d) delta[d] = dt_bias[d];
-            for (int64_t r = 0; r < s->rank; ++r) {
-                const float xr = xt[r];
-                const float *restrict w = dt_proj_t + r * D;
-                for (int64_t d = 0; d < D; ++d) delta[d] += xr * w[d];
-            }
-            for (int64_t d = 0; d < D; ++d) {
-                delta[d] = softplus_f(delta[d]);
-                drive[d] = delta[d] * ut[d];
-                acc[d] = Dskip[d] * ut[d];
-            }
-            const float *bt = xt + s->rank, *ct = bt + N;
-            int64_t d0 = 0;
-            for (; d0 + BLOCK <= D; d0 += BLOCK) /* fixed width: the block stays in registers */
-                scan_block(BLOCK, D, N, delta + d0, drive + d0, A2 + d0, bt, ct, h + d0, acc + d0);
-            if (d0 < D)
-                scan_block(D - d0, D, N, delta + d0, drive + d0, A2 + d0, bt, ct, h + d0, acc + d0);
-            float *yt = yb + t * D;
-            for (int64_t d = 0; d < D; ++d) yt[d] = acc[d] * silu_f(zt[d]);
-        }
-    }
-}
-
-/* out = LayerNorm(x + bias) of one row of C: partial sums in BLOCK lanes (vectorized) */
-static inline void bias_layer_norm(int64_t C, const float *restrict x, const float *restrict bias,
-                                   const float *restrict gamma, const float *restrict beta,
-                                   float eps, float *restrict out) {
-    float partial[BLOCK] = {0}, total = 0.0f;
-    int64_t c = 0;
-    for (; c + BLOCK <= C; c += BLOCK)
-        for (int64_t j = 0; j < BLOCK; ++j) partial[j] += (out[c + j] = x[c + j] + bias[c + j]);
-    for (; c < C; ++c) total += (out[c] = x[c] + bias[c]);
-    for (int64_t j = 0; j < BLOCK; ++j) total += partial[j];
-    const float mean = total / (float)C;
-    float squares[BLOCK] = {0}, square_total = 0.0f;
-    for (c = 0; c + BLOCK <= C; c += BLOCK)
-        for (int64_t j = 0; j < BLOCK; ++j) {
-            const float v = out[c + j] - mean;
-            squares[j] += v * v;
-        }
-    for (; c < C; ++c) square_total += (out[c] - mean) * (out[c] - mean);
-    for (int64_t j = 0; j < BLOCK; ++j) square_total += squares[j];
-    const float inv = 1.0f / __builtin_sqrtf(square_total / (float)C + eps);
-    for (c = 0; c < C; ++c) out[c] = (out[c] - mean) * inv * gamma[c] + beta[c];
-}
+#include "kernels.h" /* the math and the blocks */
 
 /* ---- onnxruntime glue ------------------------------------------------------------------------- */
 
-#define MAX_INPUTS 8
+#define MAX_INPUTS 16
 #define MAX_DIMS 4
 #define MAX_SIZE ((int64_t)1 << 24) /* per dimension: keeps every product below 2^48 */
 
@@ -449,6 +268,70 @@ static int norm_check(const int64_t dims[][MAX_DIMS], const int *rank, char *why
     return ok;
 }
 
+/* FiLMMambaLayer: the layer's input, its FiLM, its LayerNorm, then MambaInner's weights between
+   in_proj and out_proj (the op computes both projections too) */
+static const char *const layer_names[] = {
+    "x", "scale", "shift", "norm_w", "norm_b", "eps", "in_proj_p", "conv_w", "conv_b",
+    "x_proj_p", "dt_proj_t", "dt_bias", "A2", "D", "out_proj_p"};
+static const int layer_ranks[] = {3, 3, 3, 1, 1, 1, 3, 2, 1, 3, 2, 1, 2, 1, 3};
+
+enum { S_BATCH, S_LENGTH, S_ONE, S_HIDDEN, S_INNER, S_IN_PANELS, S_X_PANELS, S_OUT_PANELS,
+       S_PANEL, S_KERNEL, S_STATE, S_RANK, S_COUNT };
+static const char *const layer_sizes[] = {
+    "the batch size", "the sequence length", "the FiLM token axis (1)", "H (the model width)",
+    "D (channels)", "the number of panels", "the number of panels", "the number of panels",
+    "the panel width", "the kernel size", "the state size", "the dt rank"};
+/* (input, axis, size) for every axis of every input; `least` of each size */
+static const int layer_axes[][3] = {
+    {0, 0, S_BATCH}, {0, 1, S_LENGTH}, {0, 2, S_HIDDEN}, {1, 0, S_BATCH}, {1, 1, S_ONE},
+    {1, 2, S_HIDDEN}, {2, 0, S_BATCH}, {2, 1, S_ONE}, {2, 2, S_HIDDEN}, {3, 0, S_HIDDEN},
+    {4, 0, S_HIDDEN}, {6, 0, S_IN_PANELS}, {6, 1, S_HIDDEN}, {6, 2, S_PANEL}, {7, 0, S_KERNEL},
+    {7, 1, S_INNER}, {8, 0, S_INNER}, {9, 0, S_X_PANELS}, {9, 1, S_INNER}, {9, 2, S_PANEL},
+    {10, 0, S_RANK}, {10, 1, S_INNER}, {11, 0, S_INNER}, {12, 0, S_STATE}, {12, 1, S_INNER},
+    {13, 0, S_INNER}, {14, 0, S_OUT_PANELS}, {14, 1, S_INNER}, {14, 2, S_PANEL}};
+static const int64_t layer_least[S_COUNT] = {0, 0, 1, 1, 1, 1, 1, 1, 1, 1, 1, 1};
+
+/* a projection's panels (ceil(outputs / PANEL), inputs, PANEL): 1 when `panels` is that count */
+static int panels_fit(int64_t panels, int64_t outputs, const char *input, char *why, size_t size) {
+    const int64_t expected = (outputs + PANEL - 1) / PANEL;
+    if (panels < 0 || outputs < 0 || panels == expected) return 1;
+    snprintf(why, size, "input %s has %lld panels, expected ceil(%lld / %d) = %lld", input,
+             (long long)panels, (long long)outputs, PANEL, (long long)expected);
+    return 0;
+}
+
+static int layer_check(const int64_t dims[][MAX_DIMS], const int *rank, char *why, size_t size) {
+    Agreed s[S_COUNT];
+    for (int i = 0; i < S_COUNT; ++i) s[i] = (Agreed){-1, ""};
+    int ok = 1;
+    for (size_t a = 0; ok && a < sizeof layer_axes / sizeof layer_axes[0]; ++a) {
+        const int input = layer_axes[a][0], axis = layer_axes[a][1], which = layer_axes[a][2];
+        ok = agree(&s[which], DIM(input, axis), layer_least[which], layer_sizes[which],
+                   layer_names[input], why, size);
+    }
+    if (ok && s[S_ONE].value > 1) {
+        snprintf(why, size, "inputs scale and shift must have shape (B, 1, H), got %lld tokens",
+                 (long long)s[S_ONE].value);
+        ok = 0;
+    }
+    if (ok && s[S_PANEL].value >= 0 && s[S_PANEL].value != PANEL) {
+        snprintf(why, size, "the projections' panels must be %d columns wide, got %lld",
+                 PANEL, (long long)s[S_PANEL].value);
+        ok = 0;
+    }
+    const int64_t D = s[S_INNER].value;
+    ok = ok && panels_fit(s[S_IN_PANELS].value, D < 0 ? -1 : 2 * D, "in_proj_p", why, size);
+    ok = ok && panels_fit(s[S_OUT_PANELS].value, s[S_HIDDEN].value, "out_proj_p", why, size);
+    const int64_t R = s[S_RANK].value, N = s[S_STATE].value;
+    ok = ok && panels_fit(s[S_X_PANELS].value, R < 0 || N < 0 ? -1 : R + 2 * N, "x_proj_p", why,
+                          size);
+    if (ok && DIM(5, 0) >= 0 && DIM(5, 0) != 1) {
+        snprintf(why, size, "input eps must hold 1 value, got %lld", (long long)DIM(5, 0));
+        ok = 0;
+    }
+    return ok;
+}
+
 /* the rank and size checks of `op` on `in`; NULL when they pass */
 static OrtStatus *check_inputs(const Kernel *kernel, const Inputs *in) {
     char why[320];
@@ -504,10 +387,23 @@ static OrtStatus *output(const Kernel *kernel, void *context, const int64_t *dim
 #define FLUSHED(call) call
 #endif
 
+static OrtStatus *check_eps(const Kernel *kernel, float eps) {
+    if (eps >= 0.0f && eps < 1.0f) return NULL; /* false for NaN too */
+    return fail(ORT_INVALID_ARGUMENT, kernel->op->name, kernel->node, "eps must be in [0, 1)");
+}
+
+/* the decays' exp2 (exp2_decay_f) needs delta A2 <= 0: A2 = -exp(A_log)^T log2(e) is */
+static OrtStatus *check_A2(const Kernel *kernel, int64_t count, const float *A2) {
+    if (all_nonpositive(count, A2)) return NULL;
+    return fail(ORT_INVALID_ARGUMENT, kernel->op->name, kernel->node,
+                "input A2 (-exp(A_log) log2(e)) must be <= 0 everywhere, without NaN");
+}
+
 static OrtStatus *mamba_inner_compute(void *kernel_ptr, void *context) {
     const Kernel *kernel = (const Kernel *)kernel_ptr;
     Inputs in;
     OrtStatus *status = read_inputs(kernel, context, &in);
+    if (!status) status = check_A2(kernel, in.dims[6][0] * in.dims[6][1], in.data[6]);
     if (status) return status;
     const int64_t *xz = in.dims[0], *conv = in.dims[1], *proj = in.dims[3], *A = in.dims[6];
     Shape s = {xz[0], xz[1], xz[2] / 2, conv[0], A[0], proj[0] - 2 * A[0], proj[0]};
@@ -517,15 +413,37 @@ static OrtStatus *mamba_inner_compute(void *kernel_ptr, void *context) {
     if (s.batch * s.length == 0) return NULL;
     float *work = (float *)malloc(scratch_floats(&s) * sizeof(float)); /* per call: thread-safe */
     if (!work) return fail(ORT_FAIL, kernel->op->name, kernel->node, "out of memory");
-    FLUSHED(mamba_inner(&s, in.data[0], in.data[1], in.data[2], in.data[3], in.data[4],
-                        in.data[5], in.data[6], in.data[7], y, work));
+    FLUSHED(mamba_inner(&s, in.data[0], in.data[1], in.data[2], in.data[3], X_PROJ_ROWS,
+                        in.data[4], in.data[5], in.data[6], in.data[7], y, work));
     free(work);
     return NULL;
 }
 
-static OrtStatus *check_eps(const Kernel *kernel, float eps) {
-    if (eps >= 0.0f && eps < 1.0f) return NULL; /* false for NaN too */
-    return fail(ORT_INVALID_ARGUMENT, kernel->op->name, kernel->node, "eps must be in [0, 1)");
+
+/* FiLMMambaLayer: x (B, L, H), scale, shift (B, 1, H), norm_w, norm_b (H), eps (1),
+   in_proj_p (ceil(2D / 16), H, 16), MambaInner's weights but x_proj_p (ceil((R + 2N) / 16), D,
+   16), out_proj_p (ceil(H / 16), D, 16) -> (B, L, H); the projections as column panels
+   (kernels.h, matmul_panels) */
+static OrtStatus *film_mamba_layer_compute(void *kernel_ptr, void *context) {
+    const Kernel *kernel = (const Kernel *)kernel_ptr;
+    Inputs in;
+    OrtStatus *status = read_inputs(kernel, context, &in);
+    if (!status) status = check_eps(kernel, in.data[5][0]);
+    if (!status) status = check_A2(kernel, in.dims[12][0] * in.dims[12][1], in.data[12]);
+    if (status) return status;
+    const int64_t *x = in.dims[0], R = in.dims[10][0], N = in.dims[12][0];
+    const Shape s = {x[0], x[1], in.dims[8][0], in.dims[7][0], N, R, R + 2 * N};
+    float *y = NULL;
+    if ((status = output(kernel, context, x, 3, &y))) return status;
+    if (s.batch * s.length == 0) return NULL;
+    const LayerWeights w = {in.data[3], in.data[4], in.data[6], in.data[7], in.data[8],
+                            in.data[9], in.data[10], in.data[11], in.data[12], in.data[13],
+                            in.data[14], in.data[5][0]};
+    float *work = (float *)malloc(layer_scratch_floats(&s, x[2]) * sizeof(float)); /* per call */
+    if (!work) return fail(ORT_FAIL, kernel->op->name, kernel->node, "out of memory");
+    FLUSHED(film_mamba_layer(&s, x[2], in.data[0], in.data[1], in.data[2], &w, y, work));
+    free(work);
+    return NULL;
 }
 
 /* PointNormRelu: x (M, C), bias, gamma, beta (C), eps (1) -> relu(LayerNorm(x + bias)) (M, C) */
@@ -641,6 +559,8 @@ static const FastdpOp ops[] = {
     FASTDP_OP("PointNormRelu", 5, point_norm_relu_compute, norm_names, norm_ranks, norm_check),
     FASTDP_OP("PointNormMaxRelu", 5, point_norm_max_relu_compute, norm_names, norm_max_ranks,
               norm_check),
+    FASTDP_OP("FiLMMambaLayer", 15, film_mamba_layer_compute, layer_names, layer_ranks,
+              layer_check),
 };
 
 /* the entry point onnxruntime calls from SessionOptions.register_custom_ops_library */
