@@ -59,7 +59,8 @@ LEGACY_FUSED = Path(__file__).parent / "data" / "legacy" / "mamba-fused" / "poli
 def test_each_shrunk_weight_of_each_custom_op_is_refused(export, fused, tmp_path):
     """The issue's report: shrink one weight of a fused export (its last axis to 1 value, eps to
     none) and the file is refused with the op and node named, never a NaN or an action. Today's
-    exports use FiLMMambaLayer; older ones (tests/data/legacy) MambaInner, still registered."""
+    exports use FiLMMambaLayer and HeadConv; older ones (tests/data/legacy) MambaInner, still
+    registered."""
     path, inputs, _, _ = fused
     if export == "legacy":
         path = LEGACY_FUSED
@@ -68,8 +69,8 @@ def test_each_shrunk_weight_of_each_custom_op_is_refused(export, fused, tmp_path
     model = onnx.load(str(path))
     cases = list(_shrunk_cases(model))
     ops = {op for _, op, _ in cases}
-    layer_op = "FiLMMambaLayer" if export == "today" else "MambaInner"
-    assert ops == {layer_op, "PointNormRelu", "PointNormMaxRelu"} and len(cases) >= 20
+    layer_ops = {"FiLMMambaLayer", "HeadConv"} if export == "today" else {"MambaInner"}
+    assert ops == {*layer_ops, "PointNormRelu", "PointNormMaxRelu"} and len(cases) >= 20
     for node_name, op, name in cases:
         edited = onnx.load(str(path))
         tensor = next(t for t in edited.graph.initializer if t.name == name)
@@ -91,7 +92,8 @@ FUZZ = textwrap.dedent(
     import numpy as np, onnxruntime as ort
     from onnx import TensorProto, helper
     from fastdp.deploy.ops import DOMAIN, library_path
-    ARITY = {"MambaInner": 8, "PointNormRelu": 5, "PointNormMaxRelu": 5, "FiLMMambaLayer": 15}
+    ARITY = {"MambaInner": 8, "PointNormRelu": 5, "PointNormMaxRelu": 5, "FiLMMambaLayer": 15,
+             "HeadConv": 3, "Mish": 1}
     rng = np.random.default_rng(0)
     options = ort.SessionOptions()
     options.register_custom_ops_library(str(library_path()))

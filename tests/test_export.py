@@ -523,6 +523,42 @@ def test_fused_film_mamba_layer_op_refuses_each_shrunk_input():
             session.run(None, bad)
 
 
+@pytest.mark.parametrize("length, hidden, out", [(8, 32, 32), (5, 20, 20)])  # 20: a part panel
+def test_fused_head_conv_and_mish_ops_equal_the_backbone_forms(length, hidden, out):
+    """HeadConv is the "same"-padded conv1d over the tokens (FastDPBackbone.head_conv_tokens),
+    Mish is mish at any rank; each HeadConv input shrunk (and an even kernel) is refused."""
+    from onnxruntime.capi.onnxruntime_pybind11_state import InvalidArgument
+
+    from fastdp.export.forms import column_panels
+    from fastdp.policy.mamba import FastDPBackbone
+
+    torch.manual_seed(length)
+    conv = torch.nn.Conv1d(hidden, out, 3, padding=1)
+    x = torch.randn(2, length, hidden)
+    with torch.no_grad():
+        head = FastDPBackbone(4, 8, hidden_dim=hidden, n_layers=1)
+        head.head_conv = conv
+        expected = head.head_conv_tokens(x).numpy()
+        weight = conv.weight.permute(2, 1, 0).reshape(-1, out)  # (K H, H_out), windows' order
+        inputs = {"x": x, "weight_p": column_panels(weight), "bias": conv.bias}
+    inputs = {k: np.ascontiguousarray(v.detach().numpy(), np.float32) for k, v in inputs.items()}
+    session = _custom_op_session("HeadConv", {k: v.shape for k, v in inputs.items()})
+    np.testing.assert_allclose(session.run(None, inputs)[0], expected, rtol=1e-5, atol=1e-5)
+    even = inputs["weight_p"][:, : 2 * hidden]
+    bad_cases = [{**inputs, "weight_p": even}]  # rows 2 H: an even kernel
+    for name, value in inputs.items():
+        bad_cases.append({**inputs, name: np.ascontiguousarray(value[..., :1])})
+    for bad in bad_cases:
+        session = _custom_op_session("HeadConv", {k: v.shape for k, v in bad.items()})
+        with pytest.raises(InvalidArgument, match=r"fastdp op HeadConv \(node ''\): "):
+            session.run(None, bad)
+    values = np.array([-30.0, -5.0, -0.5, 0.0, 0.7, 3.0, 19.9, 20.1, 60.0], np.float32)
+    for shape in [(9,), (3, 3), (1, 3, 1, 3)]:
+        got = _custom_op_session("Mish", {"x": shape}).run(None, {"x": values.reshape(shape)})[0]
+        reference = torch.nn.functional.mish(torch.from_numpy(values)).numpy().reshape(shape)
+        np.testing.assert_allclose(got, reference, rtol=1e-6, atol=1e-7)
+
+
 @pytest.mark.parametrize("channels", [64, 20])  # 20: not a full block
 def test_fused_point_norm_ops_equal_layer_norm_relu_and_max(channels):
     rng = np.random.default_rng(channels)

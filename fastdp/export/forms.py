@@ -13,10 +13,11 @@ function as the piece it replaces (the numbers behind each choice are in docs/de
   mish([step_embedding, cond]) = [mish(step_embedding), mish(cond)], and the step-embedding half is
   a constant for a fixed schedule;
 - fused: each FiLM-Mamba layer (FiLM, LayerNorm, in_proj, the Mamba block's inner part, out_proj,
-  residual) is one `ai.fastdp::FiLMMambaLayer` node, and each point layer's bias + LayerNorm +
-  ReLU (the last one with the max-pool) one `PointNorm*` node (the custom ops of
-  fastdp/deploy/ops/fastdp_ops.c). `_FusedMambaInner` (one `MambaInner` node per block, what
-  exports before FiLMMambaLayer used) stays for its tests: the op is registered for old files.
+  residual) is one `ai.fastdp::FiLMMambaLayer` node, the head conv one `HeadConv` node, every
+  mish one `Mish` node, and each point layer's bias + LayerNorm + ReLU (the last one with the
+  max-pool) one `PointNorm*` node (the custom ops of fastdp/deploy/ops/fastdp_ops.c).
+  `_FusedMambaInner` (one `MambaInner` node per block, what exports before FiLMMambaLayer used)
+  stays for its tests: the op is registered for old files.
 """
 
 from __future__ import annotations
@@ -127,6 +128,46 @@ class _PointNormMaxRelu(torch.autograd.Function):
         out = g.op(f"{DOMAIN}::PointNormMaxRelu", x, bias, weight, norm_bias, eps)
         sizes = x.type().varyingSizes()
         return _typed_like(out, x, [sizes[0], sizes[2]])
+
+
+class _FusedMish(torch.autograd.Function):
+    """mish as one `ai.fastdp::Mish` node when traced (instead of Clip, Exp and 5 arithmetic
+    nodes); mish_exp_div in torch."""
+
+    @staticmethod
+    def forward(ctx, x):
+        return mish_exp_div(x)
+
+    @staticmethod
+    def symbolic(g, x):
+        return _typed_like(g.op(f"{DOMAIN}::Mish", x), x, x.type().varyingSizes())
+
+
+def fused_mish(x: torch.Tensor) -> torch.Tensor:
+    """mish, traced as the `ai.fastdp::Mish` node."""
+    return _FusedMish.apply(x)
+
+
+class FusedMish(nn.Module):
+    """nn.Mish's fused export form."""
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        return fused_mish(x)
+
+
+class _FusedHeadConv(torch.autograd.Function):
+    """FastDP's head conv1d ("same" padding) over the tokens as one `ai.fastdp::HeadConv` node
+    when traced; `stock` (the export form's matmuls) in torch. Node inputs: x (B, L, H);
+    weight_p, the (K H, H_out) window weight as `column_panels`; bias (H_out)."""
+
+    @staticmethod
+    def forward(ctx, stock, x, weight_p, bias):
+        return stock
+
+    @staticmethod
+    def symbolic(g, stock, x, weight_p, bias):
+        out = g.op(f"{DOMAIN}::HeadConv", x, weight_p, bias)
+        return _typed_like(out, x, [*x.type().varyingSizes()[:-1], bias.type().varyingSizes()[0]])
 
 
 # ---- export forms of the policy's modules ------------------------------------------------------
@@ -263,6 +304,20 @@ def column_panels(weight: torch.Tensor, width: int = PANEL) -> torch.Tensor:
     return padded.reshape(k, panels, width).permute(1, 0, 2).contiguous()
 
 
+class FusedFastDPBackbone(ExportFastDPBackbone):
+    """ExportFastDPBackbone with mish and the head conv as fastdp custom ops."""
+
+    act = staticmethod(fused_mish)
+
+    def _setup(self, timesteps: list[int], horizon: int) -> None:
+        super()._setup(timesteps, horizon)
+        self.register_buffer("head_weight_p", column_panels(self.head_weight))
+
+    def head_conv_tokens(self, x: torch.Tensor) -> torch.Tensor:
+        stock = super().head_conv_tokens(x)
+        return _FusedHeadConv.apply(stock, x, self.head_weight_p, self.head_conv.bias)
+
+
 def _causal_conv_band(conv: nn.Conv1d, length: int) -> torch.Tensor:
     """Depthwise causal conv (d, 1, K) as a band (L_out, L_in, d): y_t = sum_s band[t, s] x_s."""
     weight = conv.weight.detach()[:, 0, :]  # (d, K)
@@ -343,9 +398,10 @@ def for_export(policy, timesteps: list[int], fused: bool = False):
             _as(layer.mixer, FusedMambaBlock if fused else ExportMambaBlock, horizon)
             if fused:
                 _as(layer, FusedFiLMMambaLayer)
-        _as(export.model, ExportFastDPBackbone, timesteps, horizon)  # before Mish is swapped
+        backbone = FusedFastDPBackbone if fused else ExportFastDPBackbone
+        _as(export.model, backbone, timesteps, horizon)  # before Mish is swapped
     for parent in export.modules():  # per module: nothing global is patched
         for name, child in list(parent.named_children()):
             if isinstance(child, nn.Mish):
-                setattr(parent, name, MishExpDiv())
+                setattr(parent, name, FusedMish() if fused else MishExpDiv())
     return export

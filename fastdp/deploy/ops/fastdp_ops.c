@@ -179,10 +179,17 @@ static OrtStatus *tensor_dims(const void *value, int64_t *dims, int *rank) {
 }
 
 /* ranks and sizes: every input's rank as declared, every size within [0, MAX_SIZE] */
+#define ANY_RANK (-1) /* an input_ranks entry: any rank from 0 to MAX_DIMS */
+
 static int check_ranks(const FastdpOp *op, const Inputs *in, char *why, size_t size) {
     for (size_t i = 0; i < op->n_inputs; ++i) {
         if (in->rank[i] < 0) continue;
-        if (in->rank[i] != op->input_ranks[i]) {
+        if (op->input_ranks[i] == ANY_RANK && in->rank[i] > MAX_DIMS) {
+            snprintf(why, size, "input %zu (%s) must have rank %d at most, got more", i,
+                     op->input_names[i], MAX_DIMS);
+            return 0;
+        }
+        if (op->input_ranks[i] != ANY_RANK && in->rank[i] != op->input_ranks[i]) {
             snprintf(why, size, "input %zu (%s) must have rank %d, got rank %d", i,
                      op->input_names[i], op->input_ranks[i], in->rank[i]);
             return 0;
@@ -332,6 +339,42 @@ static int layer_check(const int64_t dims[][MAX_DIMS], const int *rank, char *wh
     return ok;
 }
 
+/* HeadConv: FastDP's head conv1d over the tokens, "same" padding (K odd) */
+static const char *const head_conv_names[] = {"x", "weight_p", "bias"};
+static const int head_conv_ranks[] = {3, 3, 1};
+
+static int head_conv_check(const int64_t dims[][MAX_DIMS], const int *rank, char *why,
+                           size_t size) {
+    Agreed H = {-1, ""}, out = {-1, ""}, panels = {-1, ""}, width = {-1, ""}, rows = {-1, ""};
+    int ok = agree(&H, DIM(0, 2), 1, "H (input channels)", "x", why, size);
+    ok = ok && agree(&panels, DIM(1, 0), 1, "the number of panels", "weight_p", why, size);
+    ok = ok && agree(&rows, DIM(1, 1), 1, "K H (window rows)", "weight_p", why, size);
+    ok = ok && agree(&width, DIM(1, 2), PANEL, "the panel width", "weight_p", why, size);
+    ok = ok && agree(&out, DIM(2, 0), 1, "the output channels", "bias", why, size);
+    if (ok && width.value > PANEL) {
+        snprintf(why, size, "input weight_p must be panels of %d columns, got %lld", PANEL,
+                 (long long)width.value);
+        ok = 0;
+    }
+    ok = ok && panels_fit(panels.value, out.value, "weight_p", why, size);
+    if (ok && rows.value >= 0 && H.value >= 0 &&
+        (rows.value % H.value || (rows.value / H.value) % 2 == 0)) {
+        snprintf(why, size, "input weight_p has %lld rows: not an odd kernel size times H = %lld",
+                 (long long)rows.value, (long long)H.value);
+        ok = 0;
+    }
+    return ok;
+}
+
+/* Mish: any shape, elementwise */
+static const char *const mish_names[] = {"x"};
+static const int mish_ranks[] = {ANY_RANK};
+
+static int mish_check(const int64_t dims[][MAX_DIMS], const int *rank, char *why, size_t size) {
+    (void)dims, (void)rank, (void)why, (void)size;
+    return 1;
+}
+
 /* the rank and size checks of `op` on `in`; NULL when they pass */
 static OrtStatus *check_inputs(const Kernel *kernel, const Inputs *in) {
     char why[320];
@@ -443,6 +486,39 @@ static OrtStatus *film_mamba_layer_compute(void *kernel_ptr, void *context) {
     if (!work) return fail(ORT_FAIL, kernel->op->name, kernel->node, "out of memory");
     FLUSHED(film_mamba_layer(&s, x[2], in.data[0], in.data[1], in.data[2], &w, y, work));
     free(work);
+    return NULL;
+}
+
+/* HeadConv: x (B, L, H), weight_p (ceil(H_out / 16), K H, 16), bias (H_out) -> (B, L, H_out) */
+static OrtStatus *head_conv_compute(void *kernel_ptr, void *context) {
+    const Kernel *kernel = (const Kernel *)kernel_ptr;
+    Inputs in;
+    OrtStatus *status = read_inputs(kernel, context, &in);
+    if (status) return status;
+    const int64_t B = in.dims[0][0], L = in.dims[0][1], H = in.dims[0][2];
+    const int64_t out_dims[3] = {B, L, in.dims[2][0]};
+    float *y = NULL;
+    if ((status = output(kernel, context, out_dims, 3, &y))) return status;
+    if (B * L == 0) return NULL;
+    const int64_t K = in.dims[1][1] / H;
+    float *windows = (float *)malloc((size_t)(L * K * H) * sizeof(float)); /* per call */
+    if (!windows) return fail(ORT_FAIL, kernel->op->name, kernel->node, "out of memory");
+    head_conv(B, L, H, K, out_dims[2], in.data[0], in.data[1], in.data[2], y, windows);
+    free(windows);
+    return NULL;
+}
+
+/* Mish: x (any shape) -> x tanh(softplus(x)) */
+static OrtStatus *mish_compute(void *kernel_ptr, void *context) {
+    const Kernel *kernel = (const Kernel *)kernel_ptr;
+    Inputs in;
+    OrtStatus *status = read_inputs(kernel, context, &in);
+    if (status) return status;
+    int64_t count = 1;
+    for (int i = 0; i < in.rank[0]; ++i) count *= in.dims[0][i];
+    float *y = NULL;
+    if ((status = output(kernel, context, in.dims[0], (size_t)in.rank[0], &y))) return status;
+    FLUSHED(for (int64_t i = 0; i < count; ++i) y[i] = mish_f(in.data[0][i]));
     return NULL;
 }
 
@@ -561,6 +637,8 @@ static const FastdpOp ops[] = {
               norm_check),
     FASTDP_OP("FiLMMambaLayer", 15, film_mamba_layer_compute, layer_names, layer_ranks,
               layer_check),
+    FASTDP_OP("HeadConv", 3, head_conv_compute, head_conv_names, head_conv_ranks, head_conv_check),
+    FASTDP_OP("Mish", 1, mish_compute, mish_names, mish_ranks, mish_check),
 };
 
 /* the entry point onnxruntime calls from SessionOptions.register_custom_ops_library */

@@ -90,6 +90,13 @@ static inline float softplus_f(float x) {
 
 static inline float silu_f(float x) { return x / (1.0f + exp_f(-x)); }
 
+/* mish as the export's stock form: x n / (n + 2), n = e^x (e^x + 2), e^x of min(x, 20) (tanh of
+   softplus is 1 in float32 beyond); a NaN x stays NaN */
+static inline float mish_f(float x) {
+    const float e = exp_f(x < 20.0f ? x : 20.0f), n = e * (e + 2.0f);
+    return x * (n / (n + 2.0f));
+}
+
 /* ---- small matmuls ---------------------------------------------------------------------------- */
 
 enum { TILE_ROWS = 4, TILE_COLS = 16 };
@@ -419,6 +426,30 @@ static void film_mamba_layer(const Shape *s, int64_t H, const float *x, const fl
         mamba_inner(&one, xz, w->conv_w, w->conv_b, w->x_proj_p, X_PROJ_PANELS, w->dt_proj_t,
                     w->dt_bias, w->A2, w->Dskip, y, work);
         matmul_panels(L, D, H, y, w->out_proj_p, out_b);
+    }
+}
+
+/* FastDP's head conv1d over the L tokens of each batch row, "same" padding (K odd, pad K / 2):
+   windows[t] = [x_{t - pad}, ..., x_{t + pad}] (zeros outside, (L, K H)), then
+   y = bias + windows weight, weight (K H, H_out) as column panels; x (B, L, H) -> y (B, L, H_out) */
+static void head_conv(int64_t B, int64_t L, int64_t H, int64_t K, int64_t H_out, const float *x,
+                      const float *weight_p, const float *bias, float *y, float *windows) {
+    const int64_t pad = K / 2;
+    for (int64_t b = 0; b < B; ++b) {
+        const float *xb = x + b * L * H;
+        float *yb = y + b * L * H_out;
+        for (int64_t t = 0; t < L; ++t) {
+            for (int64_t j = 0; j < K; ++j) {
+                const int64_t src = t + j - pad;
+                float *window = windows + (t * K + j) * H;
+                if (src >= 0 && src < L)
+                    memcpy(window, xb + src * H, sizeof(float) * (size_t)H);
+                else
+                    memset(window, 0, sizeof(float) * (size_t)H);
+            }
+            memcpy(yb + t * H_out, bias, sizeof(float) * (size_t)H_out);
+        }
+        matmul_panels(L, K * H, H_out, windows, weight_p, yb);
     }
 }
 
