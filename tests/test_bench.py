@@ -9,13 +9,14 @@ import math
 from pathlib import Path
 
 import pytest
+import tomllib
 from helpers import run_cli
 
 from fastdp.bench import stats
 from fastdp.bench.cells import top5_cell
-from fastdp.bench.runner import run_bench
+from fastdp.bench.runner import plan, run_bench
 from fastdp.bench.settings import parse_setting, training_setting
-from fastdp.bench.spec import load_spec, preset_names
+from fastdp.bench.spec import load_spec, preset_names, spec_from_dict
 from fastdp.errors import FastDPError
 from fastdp.rollout.stats import mcnemar_exact
 
@@ -181,6 +182,21 @@ def test_presets_load_and_say_what_the_issue_asks():
     assert horizons == [8, 16, 32]
     smoke = load_spec(preset="smoke", overrides=["eval.episodes=3", "budget.epochs=1"])
     assert (smoke.eval.episodes, smoke.budget.epochs) == (3, 1)
+    adroit = load_spec(preset="paper-adroit")
+    assert adroit.tasks == ("adroit/hammer", "adroit/door", "adroit/pen")
+    assert "warm-history-5~0.3" in adroit.settings and adroit.data.max_attempts == 40
+
+
+def test_expert_config_reaches_collect_and_is_checked_per_task():
+    text = 'tasks = ["adroit/door"]\n[data]\nexpert_config = { samples = 8, horizon = 6 }\n'
+    spec = spec_from_dict(tomllib.loads(text))
+    jobs = [j for j in plan(spec, Path("/nowhere")) if j.kind == "collect"]
+    assert jobs[0].args["data"]["expert_config"] == {"samples": 8, "horizon": 6}
+    with pytest.raises(FastDPError, match="expert_config, adroit/door: .*samples"):
+        spec_from_dict(tomllib.loads(text.replace("samples = 8", "samples = 1")))
+    scripted = 'tasks = ["metaworld/reach"]\n[data]\nexpert_config = { samples = 8 }\n'
+    with pytest.raises(FastDPError, match="takes no expert settings"):
+        spec_from_dict(tomllib.loads(scripted))
 
 
 @pytest.mark.parametrize(

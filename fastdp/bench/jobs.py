@@ -50,6 +50,7 @@ def collect_job(task: str, out: str, data: dict) -> dict:
         n = ReplayBuffer.open(out_path).n_episodes
         if n >= data["episodes"]:
             return {"dataset": out, "episodes": n, "reused": True}
+    data = {**data, "expert_config": data.get("expert_config") or None}
     config = CollectConfig(task=task, out=out_path, resume=out_path.exists(), **data)
     result = collect(config)
     return {"dataset": out, "episodes": result.kept, "reused": False}

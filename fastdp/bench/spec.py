@@ -5,7 +5,8 @@
     seeds = [0]                       # training seeds (each variant may give its own)
     settings = ["cold-10", "warm-history-5"]
     protocols = ["top5", "final"]     # and "probe" (open loop)
-    [data]    episodes, num_points, seed, workers, max_episode_steps, keep_failures
+    [data]    episodes, num_points, seed, workers, max_episode_steps, keep_failures,
+              max_attempts, expert_config = {KEY = VALUE} (Adroit's MPC planner, every task)
     [budget]  epochs, budget_minutes, max_minutes   # per run (a variant's [train] may override)
     [train]   any TrainConfig field, for every run (eval_every, batch_size, threads, ...)
     [eval]    episodes, episodes_per_setting, seed, workers, threads, max_episode_steps, device
@@ -50,6 +51,8 @@ class DataSpec:
     workers: int = 1
     max_episode_steps: int | None = None
     keep_failures: bool = False
+    max_attempts: int | None = None  # default: 3 x episodes (fastdp collect's)
+    expert_config: dict = field(default_factory=dict)  # planner settings; {}: each task's own
 
 
 @dataclass(frozen=True)
@@ -266,10 +269,15 @@ def _variant(data, where: str) -> Variant:
 def _validate(spec: BenchSpec, source: str) -> None:
     """Tasks, settings, protocols, names and every run's configs, before anything is written."""
     from fastdp.envs import get_task
+    from fastdp.envs.make import expert_settings
     from fastdp.policy.config import BACKBONES, PolicyConfig
 
     for task in spec.tasks:
         get_task(task)  # FastDPError with close matches
+        try:
+            expert_settings(task, spec.data.expert_config or None)
+        except FastDPError as exc:
+            raise FastDPError(f"{source} [data] expert_config, {task}: {exc}") from exc
     for name in spec.protocols:
         if name not in PROTOCOLS:
             raise FastDPError(f"{source}: unknown protocol {name!r}; use {', '.join(PROTOCOLS)}")
