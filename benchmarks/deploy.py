@@ -1,8 +1,9 @@
 """Deployment latency per action chunk, batch 1: eager PyTorch, torch.compile, ONNX Runtime.
 
 ONNX Runtime runs two exports of each FastDP case: stock ONNX ops, and `--fused-scan` (one
-fastdp custom op per Mamba block). Eager PyTorch and the ONNX Runtime graphs are timed in
-alternating rounds, so that the ratios in a row compare the same machine state.
+fastdp custom op per FiLM-Mamba layer, docs/deployment.md). Eager PyTorch and the ONNX Runtime
+graphs are timed in alternating rounds, so that the ratios in a row compare the same machine
+state.
 
 For FastDP warm (5 steps), FastDP cold (10) and the U-Net (10; the small preset unless --unet full)
 with Meta-World shapes (512 points, agent_pos 9, action 4, T_o 2, T_p 8). Also: MACs per chunk,

@@ -491,7 +491,7 @@ def _film_mamba_layer_case(batch: int, d_model: int, length: int):
     return inputs, expected
 
 
-# d_model 20: H, 2D = 80, R + 2N = 34 not whole panels of 16; 7 tokens: not whole 4-row tiles
+# d_model 20: H, 2D = 80, R + 2N = 34 not whole panels of 24; 7 tokens: not whole 4-row tiles
 @pytest.mark.parametrize("batch, d_model, length", [(1, 32, 8), (3, 20, 7)])
 def test_fused_film_mamba_layer_op_equals_the_layer(batch, d_model, length):
     """The whole layer as one op (FiLM, LayerNorm, in_proj, MambaInner, out_proj, residual) is
@@ -523,7 +523,7 @@ def test_fused_film_mamba_layer_op_refuses_each_shrunk_input():
             session.run(None, bad)
 
 
-@pytest.mark.parametrize("length, hidden, out", [(8, 32, 32), (5, 20, 20)])  # 20: a part panel
+@pytest.mark.parametrize("length, hidden, out", [(8, 32, 32), (5, 20, 30)])  # 30: a part panel
 def test_fused_head_conv_and_mish_ops_equal_the_backbone_forms(length, hidden, out):
     """HeadConv is the "same"-padded conv1d over the tokens (FastDPBackbone.head_conv_tokens),
     Mish is mish at any rank; each HeadConv input shrunk (and an even kernel) is refused."""

@@ -35,7 +35,7 @@ from fastdp.policy.mamba import FastDPBackbone, FiLMMambaLayer, MambaBlock
 
 SOFTPLUS_LINEAR_ABOVE = 20.0  # as torch.nn.functional.softplus's threshold
 MISH_SATURATES_ABOVE = 20.0  # tanh(softplus(x)) == 1 in float32 beyond this
-PANEL = 16  # columns per panel of the FiLMMambaLayer op's projection weights (kernels.h)
+PANEL = 24  # columns per panel of the fastdp ops' matmul weights (kernels.h's PANEL)
 
 
 def softplus_exp_log(x: torch.Tensor) -> torch.Tensor:

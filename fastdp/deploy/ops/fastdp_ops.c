@@ -3,7 +3,7 @@
  * Op "FiLMMambaLayer" (what `fastdp export --fused-scan` writes): a whole FiLMMambaLayer,
  *   inputs  x (B, L, H); scale = 1 + FiLM scale, shift (B, 1, H); norm_w, norm_b (H), eps (1);
  *           in_proj_p, x_proj_p, out_proj_p: the projections' (in, out) weights as column panels
- *           (ceil(out / 16), in, 16), zero-padded; the other weights as MambaInner's below
+ *           (ceil(out / 24), in, 24), zero-padded; the other weights as MambaInner's below
  *   output  h + out_proj(MambaInner(in_proj(LayerNorm(h)))), h = shift + x scale  (B, L, H)
  *
  * Op "MambaInner" (exports from before FiLMMambaLayer; still registered) (the part of a Mamba block that mamba_ssm's
@@ -464,8 +464,8 @@ static OrtStatus *mamba_inner_compute(void *kernel_ptr, void *context) {
 
 
 /* FiLMMambaLayer: x (B, L, H), scale, shift (B, 1, H), norm_w, norm_b (H), eps (1),
-   in_proj_p (ceil(2D / 16), H, 16), MambaInner's weights but x_proj_p (ceil((R + 2N) / 16), D,
-   16), out_proj_p (ceil(H / 16), D, 16) -> (B, L, H); the projections as column panels
+   in_proj_p (ceil(2D / 24), H, 24), MambaInner's weights but x_proj_p (ceil((R + 2N) / 24), D,
+   24), out_proj_p (ceil(H / 24), D, 24) -> (B, L, H); the projections as column panels
    (kernels.h, matmul_panels) */
 static OrtStatus *film_mamba_layer_compute(void *kernel_ptr, void *context) {
     const Kernel *kernel = (const Kernel *)kernel_ptr;
@@ -489,7 +489,7 @@ static OrtStatus *film_mamba_layer_compute(void *kernel_ptr, void *context) {
     return NULL;
 }
 
-/* HeadConv: x (B, L, H), weight_p (ceil(H_out / 16), K H, 16), bias (H_out) -> (B, L, H_out) */
+/* HeadConv: x (B, L, H), weight_p (ceil(H_out / 24), K H, 24), bias (H_out) -> (B, L, H_out) */
 static OrtStatus *head_conv_compute(void *kernel_ptr, void *context) {
     const Kernel *kernel = (const Kernel *)kernel_ptr;
     Inputs in;

@@ -99,7 +99,7 @@ static inline float mish_f(float x) {
 
 /* ---- small matmuls ---------------------------------------------------------------------------- */
 
-enum { TILE_ROWS = 4, TILE_COLS = 16 };
+enum { TILE_ROWS = 4, TILE_VECTORS = 3, TILE_COLS = 8 * TILE_VECTORS };
 
 /* 8 floats as one value (GCC / clang vector extension): one AVX2 register, two SSE or NEON */
 typedef float f8 __attribute__((vector_size(32)));
@@ -110,25 +110,27 @@ static inline f8 load8(const float *p) {
     return v;
 }
 
-/* C (TILE_ROWS x TILE_COLS, stride ldc) += A (TILE_ROWS x K, stride lda) B (K x TILE_COLS,
-   stride ldb): the 8 accumulators stay in registers over all of K (written with vector types:
-   gcc's auto-vectorizer vectorizes the rows instead, through memory) */
-static inline void matmul_tile(int64_t K, const float *restrict A, int64_t lda,
-                               const float *restrict B, int64_t ldb, float *restrict C,
-                               int64_t ldc) {
-    f8 acc[TILE_ROWS][2];
+/* C (TILE_ROWS x 8 vectors, stride ldc) += A (TILE_ROWS x K, stride lda) B (K x 8 vectors,
+   stride ldb), vectors <= TILE_VECTORS a constant where it is inlined: the accumulators stay in
+   registers over all of K (written with vector types: gcc's auto-vectorizer vectorizes the rows
+   instead, through memory). 4 x 3 of them: AVX2's 16 registers hold them, B's 3 vectors and a
+   broadcast, and 12 independent FMAs per k cover the FMA latency (8 did not: 5 cycles on Zen 2) */
+static inline __attribute__((always_inline)) void matmul_tile(int vectors, int64_t K,
+                                                               const float *restrict A, int64_t lda,
+                                                               const float *restrict B, int64_t ldb,
+                                                               float *restrict C, int64_t ldc) {
+    f8 acc[TILE_ROWS][TILE_VECTORS], b[TILE_VECTORS];
     for (int i = 0; i < TILE_ROWS; ++i)
-        for (int j = 0; j < 2; ++j) acc[i][j] = load8(C + i * ldc + 8 * j);
+        for (int j = 0; j < vectors; ++j) acc[i][j] = load8(C + i * ldc + 8 * j);
     for (int64_t k = 0; k < K; ++k) {
-        const f8 b0 = load8(B + k * ldb), b1 = load8(B + k * ldb + 8);
+        for (int j = 0; j < vectors; ++j) b[j] = load8(B + k * ldb + 8 * j);
         for (int i = 0; i < TILE_ROWS; ++i) {
             const float a = A[i * lda + k];
-            acc[i][0] += a * b0;
-            acc[i][1] += a * b1;
+            for (int j = 0; j < vectors; ++j) acc[i][j] += a * b[j];
         }
     }
     for (int i = 0; i < TILE_ROWS; ++i)
-        for (int j = 0; j < 2; ++j) memcpy(C + i * ldc + 8 * j, &acc[i][j], sizeof(f8));
+        for (int j = 0; j < vectors; ++j) memcpy(C + i * ldc + 8 * j, &acc[i][j], sizeof(f8));
 }
 
 /* the same for an edge tile of rows <= TILE_ROWS, cols <= TILE_COLS */
@@ -154,10 +156,16 @@ static void matmul_panels(int64_t M, int64_t K, int64_t N, const float *A, const
         const int64_t cols = N - j < PANEL ? N - j : PANEL;
         for (int64_t i = 0; i < M; i += TILE_ROWS) {
             const int64_t rows = M - i < TILE_ROWS ? M - i : TILE_ROWS;
+            const float *Ai = A + i * K;
+            float *Cij = C + i * N + j;
             if (rows == TILE_ROWS && cols == PANEL)
-                matmul_tile(K, A + i * K, K, panel, PANEL, C + i * N + j, N);
+                matmul_tile(3, K, Ai, K, panel, PANEL, Cij, N);
+            else if (rows == TILE_ROWS && cols == 16)
+                matmul_tile(2, K, Ai, K, panel, PANEL, Cij, N);
+            else if (rows == TILE_ROWS && cols == 8)
+                matmul_tile(1, K, Ai, K, panel, PANEL, Cij, N);
             else
-                matmul_edge(rows, cols, K, A + i * K, K, panel, PANEL, C + i * N + j, N);
+                matmul_edge(rows, cols, K, Ai, K, panel, PANEL, Cij, N);
         }
     }
 }
