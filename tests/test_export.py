@@ -182,6 +182,12 @@ def test_graphs_pass_the_checker_and_carry_the_metadata(exported):
         "fastdp_version": __import__("fastdp").__version__,
     }
     assert {k: meta[k] for k in expected} == expected
+    if cfg.warmup_std is None:  # forward-process noise: the start timestep's own, in the graph
+        k = policy.warmup_start_timestep
+        assert meta["warmup_noise"] == "forward"
+        assert float(meta["warmup_std"]) == pytest.approx(scheduler.forward_std(k), rel=1e-6)
+    if (cfg.warmup_start, cfg.warmup_std) == ("0.3", None):  # the default start
+        assert meta["warmup_start_timestep"] == "30"
 
 
 @pytest.mark.parametrize("warm", [False, True], ids=["cold", "warm"])
