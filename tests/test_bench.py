@@ -269,7 +269,7 @@ def test_bench_json_has_every_cell_with_the_schema(bench):
     assert data["spec"]["name"] == "tiny" and data["machine"]
     ok = [c for c in cells if not c.get("error")]
     got = sorted((c["setting"], c["protocol"]) for c in ok)
-    assert got == sorted([("warm-history-5", "top5"), ("cold-2", "final"),
+    assert got == sorted([("warm-history-5~0.3", "top5"), ("cold-2", "final"),
                           ("warm-history-2", "final"), ("warm-plan-1", "final"),
                           ("cold-2", "probe"), ("warm-history-2", "probe"),
                           ("warm-plan-1", "probe")])  # fmt: skip
