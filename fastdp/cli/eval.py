@@ -46,9 +46,7 @@ def _warm_start(config, start: str | None, noise: str | None) -> tuple[str, floa
     if noise is None:  # the trained noise, or the paper's where a matched start needs a number
         std = config.warmup_std
         return start, PAPER_WARMUP_STD if std is None and start == "matched" else std
-    if noise == "forward":
-        if start == "matched":
-            raise FastDPError("--warmup-noise forward needs a --warmup-start fraction, not matched")
+    if noise == "forward":  # with a matched start: FastDPError from validate_config
         return start, None
     try:
         std = float(noise)

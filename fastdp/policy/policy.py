@@ -254,8 +254,7 @@ class FastDPPolicy(nn.Module):
         timestep, sqrt((1 - abar_k) / abar_k), so that x_k is a forward-process sample
         q(x_k | prior) (SDEdit's start)."""
         config = dataclasses.replace(self.config, warmup_start=start, warmup_std=std)
-        validate_config(config)
-        policy = FastDPPolicy(config, self.normalizer)
+        policy = FastDPPolicy(config, self.normalizer)  # validates the config
         policy.load_state_dict(self.state_dict())
         return policy.to(next(self.parameters()).device).eval()
 

@@ -96,10 +96,9 @@ class DDIMScheduler:
         return math.sqrt((1 - abar) / abar)
 
     def start_timestep(self, start: str, std: float | None) -> int:
-        """Warm-start timestep k: "matched" (to a numeric std) or a fraction such as "0.3"."""
+        """Warm-start timestep k: "matched" (to std, a number: validate_config checks it) or a
+        fraction of the schedule such as "0.3" (std unused)."""
         if start == "matched":
-            if std is None:
-                raise FastDPError("warmup_start 'matched' needs a numeric warmup_std (e.g. 0.1)")
             return self.matched_timestep(std)
         try:
             fraction = float(start)
