@@ -706,7 +706,7 @@ static void scan_forward_rows(int64_t b0, int64_t b1, int64_t L, int64_t D, int6
                 du[d] = dt[d] * ut[d];
                 yt[d] = 0.0f;
             }
-            scan_block(D, D, N, dt, du, A2, bb + t * N, cb + t * N, h, yt);
+            scan_block(D, D, N, dt, du, A2, bb + t * N, cb + t * N, h, yt, 0);
         }
     }
 }

@@ -178,22 +178,6 @@ typedef struct Shape {
     int64_t batch, length, dim, kernel, n_state, rank, proj; /* proj = rank + 2 n_state */
 } Shape;
 
-/* channels [0, width) of one token: every state's update, then the output accumulator */
-static inline void scan_block(int64_t width, int64_t dim, int64_t n_state, const float *delta,
-                              const float *drive, const float *A2, const float *bt, const float *ct,
-                              float *restrict h, float *restrict acc) {
-    for (int64_t n = 0; n < n_state; ++n) {
-        const float bn = bt[n], cn = ct[n];
-        const float *restrict an = A2 + n * dim;
-        float *restrict hn = h + n * dim;
-        for (int64_t j = 0; j < width; ++j) {
-            float state = exp2_neg_f(delta[j] * an[j]) * hn[j] + bn * drive[j];
-            hn[j] = state;
-            acc[j] += cn * state;
-        }
-    }
-}
-
 /* 2^x for the decays of inference, x = delta A2 with delta >= 0 (softplus) and A2 <= 0 (the ops
    refuse any other A2): so x is in [-inf, 0], or NaN from inf * 0. Clamped to [-126, 0] (NaN lands
    on -126: every comparison with NaN is false), rounded to the nearest integer k by adding
@@ -218,17 +202,20 @@ static inline float exp2_decay_f(float x) {
     return p * as_float((int32_t)(k_biased << 23));
 }
 
-/* scan_block with exp2_decay_f: inference, where the ops have checked A2 <= 0 */
-static inline void decay_scan_block(int64_t width, int64_t dim, int64_t n_state,
-                                    const float *delta, const float *drive, const float *A2,
-                                    const float *bt, const float *ct, float *restrict h,
-                                    float *restrict acc) {
+/* channels [0, width) of one token: every state's update, then the output accumulator. checked
+   (a constant at every call, so the branch is compiled away): the decay by exp2_decay_f, for
+   inference, where the ops have checked A2 <= 0; else by exp2_neg_f (the training scan, whose
+   inputs are not checked) */
+static inline void scan_block(int64_t width, int64_t dim, int64_t n_state, const float *delta,
+                              const float *drive, const float *A2, const float *bt, const float *ct,
+                              float *restrict h, float *restrict acc, const int checked) {
     for (int64_t n = 0; n < n_state; ++n) {
         const float bn = bt[n], cn = ct[n];
         const float *restrict an = A2 + n * dim;
         float *restrict hn = h + n * dim;
         for (int64_t j = 0; j < width; ++j) {
-            float state = exp2_decay_f(delta[j] * an[j]) * hn[j] + bn * drive[j];
+            const float x = delta[j] * an[j];
+            float state = (checked ? exp2_decay_f(x) : exp2_neg_f(x)) * hn[j] + bn * drive[j];
             hn[j] = state;
             acc[j] += cn * state;
         }
@@ -255,7 +242,7 @@ static inline __m256 exp2_decay8(__m256 x) {
     return _mm256_mul_ps(p, _mm256_castsi256_ps(_mm256_slli_epi32(k, 23)));
 }
 
-/* decay_scan_block for 16 channels with delta, drive and the accumulators in registers (gcc
+/* scan_block (checked) for 16 channels with delta, drive and the accumulators in registers (gcc
    re-loads and re-stores them for every state otherwise: it cannot rule out aliasing) */
 static inline void decay_scan_16(int64_t dim, int64_t n_state, const float *delta,
                                  const float *drive, const float *A2, const float *bt,
@@ -360,12 +347,12 @@ static void mamba_inner(const Shape *s, const float *xz, const float *conv_w, co
 #ifdef DECAY_SCAN_16
                 decay_scan_16(D, N, delta + d0, drive + d0, A2 + d0, bt, ct, h + d0, acc + d0);
 #else
-                decay_scan_block(BLOCK, D, N, delta + d0, drive + d0, A2 + d0, bt, ct, h + d0,
-                                 acc + d0);
+                scan_block(BLOCK, D, N, delta + d0, drive + d0, A2 + d0, bt, ct, h + d0, acc + d0,
+                           1);
 #endif
             if (d0 < D)
-                decay_scan_block(D - d0, D, N, delta + d0, drive + d0, A2 + d0, bt, ct, h + d0,
-                                 acc + d0);
+                scan_block(D - d0, D, N, delta + d0, drive + d0, A2 + d0, bt, ct, h + d0, acc + d0,
+                           1);
             float *yt = yb + t * D;
             for (int64_t d = 0; d < D; ++d) yt[d] = acc[d] * silu_f(zt[d]);
         }
