@@ -110,6 +110,15 @@ static inline f8 load8(const float *p) {
     return v;
 }
 
+/* B's vectors as register operands of the FMAs: gcc otherwise reads each one from memory once per
+   row (16 loads per k instead of 7: Zen 2 does 2 per cycle, so the tile was load-bound, ~63 instead
+   of ~85 GFLOP/s in the C harness); an empty asm that "changes" the register forces the load */
+#if defined(__AVX__) && (defined(__x86_64__) || defined(__i386__))
+#define KEEP_IN_REGISTER(v) __asm__("" : "+x"(v))
+#else
+#define KEEP_IN_REGISTER(v) (void)0
+#endif
+
 /* C (TILE_ROWS x 8 vectors, stride ldc) += A (TILE_ROWS x K, stride lda) B (K x 8 vectors,
    stride ldb), vectors <= TILE_VECTORS a constant where it is inlined: the accumulators stay in
    registers over all of K (written with vector types: gcc's auto-vectorizer vectorizes the rows
@@ -123,7 +132,10 @@ static inline __attribute__((always_inline)) void matmul_tile(int vectors, int64
     for (int i = 0; i < TILE_ROWS; ++i)
         for (int j = 0; j < vectors; ++j) acc[i][j] = load8(C + i * ldc + 8 * j);
     for (int64_t k = 0; k < K; ++k) {
-        for (int j = 0; j < vectors; ++j) b[j] = load8(B + k * ldb + 8 * j);
+        for (int j = 0; j < vectors; ++j) {
+            b[j] = load8(B + k * ldb + 8 * j);
+            KEEP_IN_REGISTER(b[j]);
+        }
         for (int i = 0; i < TILE_ROWS; ++i) {
             const float a = A[i * lda + k];
             for (int j = 0; j < vectors; ++j) acc[i][j] += a * b[j];
