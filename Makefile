@@ -10,8 +10,9 @@ $(BIN)/fastdp: pyproject.toml
 	$(BIN)/pip install -q --upgrade pip
 	# CPU torch first (on this machine it is a local file); the range in pyproject then adds nothing.
 	$(BIN)/pip install -q torch==2.13.0
-	# viz and tracking: their tests run in CI (about 35 s and 300 MB of wheels more to install)
-	$(BIN)/pip install -q -e '.[dev,adroit,viz,tracking]'
+	# viz, tracking and ray: their tests run in CI (viz + tracking about 35 s and 300 MB of wheels
+	# more to install; ray: the bench's Ray backend against a local instance)
+	$(BIN)/pip install -q -e '.[dev,adroit,viz,tracking,ray]'
 	touch $(BIN)/fastdp
 
 install: $(BIN)/fastdp

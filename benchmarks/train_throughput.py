@@ -82,7 +82,10 @@ class Bf16Loss(torch.nn.Module):
 class Trainer:
     """Policy, loss module, AdamW, schedule and EMA as `train()` builds them."""
 
-    def __init__(self, fields: dict, dataset: PointCloudDataset, compile_loss=False, bf16=False):
+    def __init__(
+        self, fields: dict, dataset: PointCloudDataset, compile_loss=False, bf16=False,
+        consecutive: int = 1,
+    ):  # fmt: skip
         from fastdp.policy import FastDPPolicy
 
         torch.manual_seed(0)
@@ -97,11 +100,15 @@ class Trainer:
             self.model = Bf16Loss(self.model)
         if compile_loss:
             self.model = torch.compile(self.model)
-        self.dataset = dataset
+        self.dataset, self.consecutive = dataset, consecutive
         self.rng = np.random.default_rng(0)
 
     def batch(self, batch_size: int) -> dict:
-        return self.dataset.get_batch(self.rng.integers(0, len(self.dataset), batch_size))
+        """Random windows, or runs of `consecutive` neighbouring ones, as `fastdp train` draws."""
+        runs, length = -(-batch_size // self.consecutive), self.consecutive
+        starts = self.rng.integers(0, len(self.dataset) - length + 1, runs)
+        indices = (starts[:, None] + np.arange(length)).reshape(-1)[:batch_size]
+        return self.dataset.get_batch(indices, share_frames=True)
 
     def step(self, batch: dict) -> float:
         return train_step(
@@ -171,17 +178,17 @@ def breakdown(trainer: Trainer, batch_size: int, repeats: int) -> dict:
     backbone = find_module(policy, "FastDPBackbone")
     batch = trainer.batch(batch_size)
     norm = policy.normalizer
-    t_o, n_points = cfg.n_obs_steps, cfg.num_points
-    point_cloud = norm.normalize("point_cloud", batch["obs"]["point_cloud"])
-    point_cloud = point_cloud.reshape(batch_size * t_o, n_points, -1)  # (B*T_o, N, 3)
+    t_o = cfg.n_obs_steps
+    point_cloud = norm.normalize("point_cloud", batch["obs"]["point_cloud"])  # (U, N, 3) frames
+    frames = batch["obs"]["frame_index"].reshape(-1)  # (B*T_o,)
     agent_pos = norm.normalize("agent_pos", batch["obs"]["agent_pos"]).reshape(batch_size * t_o, -1)
     with torch.no_grad():
-        cond = encoder(point_cloud, agent_pos).reshape(batch_size, -1)  # (B, T_o * 128)
+        cond = encoder(point_cloud, agent_pos, frames).reshape(batch_size, -1)  # (B, T_o * 128)
     sample = torch.randn(batch_size, cfg.horizon, cfg.action_dim)
     timesteps = torch.randint(0, cfg.num_train_timesteps, (batch_size,))
 
     def encoder_fwd_bwd():
-        encoder(point_cloud, agent_pos).sum().backward()
+        encoder(point_cloud, agent_pos, frames).sum().backward()
 
     def backbone_fwd_bwd():
         backbone(sample, timesteps, cond.detach().requires_grad_()).square().mean().backward()
@@ -214,8 +221,9 @@ def run_variant(dataset, name: str, options: dict, args) -> dict:
     row = {"config": name, "variant": label, "threads": threads, "batch_size": batch_size}
     try:
         trainer = Trainer(
-            CONFIGS[name], dataset, options.get("compile_loss", False), options.get("bf16", False)
-        )
+            CONFIGS[name], dataset, options.get("compile_loss", False), options.get("bf16", False),
+            options.get("consecutive", 1),
+        )  # fmt: skip
         row["params_M"] = sum(p.numel() for p in trainer.policy.parameters()) / 1e6
         row.update(measure_step(trainer, batch_size, args.warmup, args.steps))
     except Exception as exc:  # a variant that does not run is reported, not hidden
@@ -261,9 +269,11 @@ def main() -> None:
             ("fastdp", {"batch_size": 64}),
             ("fastdp", {"compile_loss": True}),
             ("fastdp", {"bf16": True}),
+            *[("fastdp", {"consecutive": run}) for run in (2, 4, 8, 16)],
         ]
         if args.only_speedups:
-            runs = [r for r in runs if r[0] != "fastdp" or set(r[1]) <= {"before", *SPEEDUPS}]
+            keep = {"before", "consecutive", *SPEEDUPS}
+            runs = [r for r in runs if r[0] != "fastdp" or set(r[1]) <= keep]
     rows = []
     with tempfile.TemporaryDirectory() as tmp:
         dataset = synthetic_dataset(Path(tmp) / "bench.zarr")

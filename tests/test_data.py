@@ -326,6 +326,26 @@ def test_dataset_items_and_batches_follow_the_window_definition(tmp_path):
     torch.testing.assert_close(loaded["obs"]["point_cloud"], batch["obs"]["point_cloud"][:4])
 
 
+def test_shared_frame_batches_hold_each_frame_once_and_index_the_same_windows(tmp_path):
+    path = tmp_path / "demo.zarr"
+    rb = ReplayBuffer.create(path)
+    for length, start in ((7, 0), (5, 7), (6, 12)):
+        rb.append_episode(make_episode(length, start))
+    ds = PointCloudDataset(path, n_obs_steps=2, horizon=3, val_ratio=0.0)
+    indices = np.array([3, 4, 5, 6, 7, 8, 12, 2])  # neighbours, an episode edge (7), a repeat
+    plain, shared = ds.get_batch(indices), ds.get_batch(indices, share_frames=True)
+    frames, frame_index = shared["obs"]["point_cloud"], shared["obs"]["frame_index"]
+    assert frame_index.shape == (8, 2) and frames.ndim == 3
+    # windows 3..6 use steps 2..6 (5 frames), 7 and 8 use 7, 7, 8 (an episode's first step
+    # repeats), 12 uses 12, 12 and 2 uses 1, 2: 9 distinct frames for 16 window steps
+    assert len(frames) == 9
+    torch.testing.assert_close(frames[frame_index], plain["obs"]["point_cloud"])
+    for key in ("agent_pos",):
+        torch.testing.assert_close(shared["obs"][key], plain["obs"][key])
+    for key in ("action", "prior_action", "prior_valid"):
+        torch.testing.assert_close(shared[key], plain[key])
+
+
 def test_dataset_split_is_seeded_by_episode_and_normalizer_uses_train_only(tmp_path):
     path = tmp_path / "demo.zarr"
     rb = ReplayBuffer.create(path)

@@ -152,6 +152,32 @@ def test_compute_loss_is_differentiable_everywhere(overrides):
     assert no_grad == []
 
 
+@pytest.mark.parametrize("overrides", [TINY, TINY_UNET])
+def test_a_batch_with_shared_frames_gives_the_plain_batchs_loss_and_gradients(overrides):
+    """Windows b and b + 1 share a frame (T_o = 2): the encoder sees it once, same numbers."""
+    cfg = PolicyConfig(**overrides, condition_on_prior=True, prior_dropout=0.0)
+    policy = FastDPPolicy(cfg, make_normalizer())
+    plain = make_batch(batch=6, cfg=cfg)
+    clouds = plain["obs"]["point_cloud"]  # (6, 2, N, C): make window b's last frame b + 1's first
+    frames = torch.cat([clouds[:1, 0], clouds[:, 1]])  # (7, N, C): the 7 distinct frames
+    plain["obs"]["point_cloud"] = torch.stack([frames[:-1], frames[1:]], dim=1)
+    shared = {**plain, "obs": {**plain["obs"], "point_cloud": frames}}
+    shared["obs"]["frame_index"] = torch.arange(6)[:, None] + torch.arange(2)  # (6, 2)
+    results = []
+    for batch in (plain, shared):
+        policy.zero_grad()
+        torch.manual_seed(5)  # the same diffusion noise and timesteps
+        loss = policy.compute_loss(batch)
+        loss.backward()
+        results.append((loss.detach(), {n: p.grad.clone() for n, p in policy.named_parameters()}))
+    torch.testing.assert_close(results[1][0], results[0][0], rtol=1e-6, atol=1e-7)
+    for name, grad in results[0][1].items():
+        torch.testing.assert_close(results[1][1][name], grad, rtol=1e-4, atol=1e-7, msg=name)
+    with pytest.raises(FastDPError, match="frame_index"):
+        shared["obs"]["frame_index"] = shared["obs"]["frame_index"][:, :1]
+        policy.compute_loss(shared)
+
+
 def test_prior_dropout_one_never_shows_the_prior():
     cfg = PolicyConfig(**TINY, condition_on_prior=True, prior_dropout=1.0)
     policy = FastDPPolicy(cfg, make_normalizer())

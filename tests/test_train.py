@@ -116,6 +116,23 @@ def test_epoch_shards_are_seeded_full_batches_that_cover_every_sample():
     assert len(single) == 12 and sorted(single[:10]) == list(range(10))  # a permutation, padded
 
 
+def test_epoch_shards_of_consecutive_windows_are_shuffled_runs_that_cover_every_sample():
+    order = epoch_shard(103, seed=3, epoch=1, rank=0, world=1, batch_size=8, consecutive=4)
+    assert len(order) == 104 and sorted(order[:103]) == list(range(103))
+    steps = np.diff(order[:103])
+    assert (steps == 1).sum() >= 103 - 2 * 27  # runs of 4 (cut at both ends): mostly +1 steps
+    assert not np.array_equal(order[:103], np.sort(order[:103]))  # the runs are shuffled
+    other = epoch_shard(103, seed=3, epoch=2, rank=0, world=1, batch_size=8, consecutive=4)
+    assert not np.array_equal(order, other)  # each epoch its own runs (and offsets)
+    # consecutive=1 is the plain seeded permutation
+    np.testing.assert_array_equal(
+        epoch_shard(103, 3, 1, 0, 1, 8, consecutive=1)[:103],
+        np.random.default_rng([3, 1]).permutation(103),
+    )
+    ranks = [epoch_shard(103, 3, 1, r, 2, 8, consecutive=4) for r in range(2)]
+    assert [len(s) for s in ranks] == [56, 56] and set(np.concatenate(ranks)) == set(range(103))
+
+
 def test_protocol_score_is_mean_of_five_best():
     assert protocol_score([0.1, 0.9, 0.5, 0.7, 0.8, 0.6, 0.2]) == pytest.approx(0.7)
     assert protocol_score([0.4, 0.6]) == pytest.approx(0.5) and protocol_score([]) is None
@@ -277,11 +294,12 @@ def test_cli_trains_a_dp3_layout_zarr_and_config_file_reproduces(tmp_path, tiny_
     data = write_dp3_zarr(tmp_path / "dp3.zarr", episodes, extra={"full_state": full_state})
     run = tmp_path / "run"
     result = cli("train", data, "--out", run, "--config", tiny_config_file, "--epochs", 2,
-                 "--no-progress")  # fmt: skip
+                 "--consecutive-windows", 3, "--no-progress")  # fmt: skip
     assert result.exit_code == 0, result.output
     assert "fastdp train" in result.output and "epochs / steps" in result.output
     saved = json.loads((run / "config.json").read_text())
     assert saved["train"]["epochs"] == 2 and saved["train"]["batch_size"] == 8
+    assert saved["train"]["consecutive_windows"] == 3
     assert saved["policy"]["n_layers"] == 1 and saved["policy"]["agent_pos_dim"] == STATE_DIM
     # the saved config.json reproduces the run: same weights
     again = cli("train", data, "--out", tmp_path / "again", "--config", run, "--no-progress")
@@ -316,6 +334,8 @@ def test_cli_bad_input_is_one_line_and_exit_2(dataset, tmp_path, tiny_config_fil
     check(["train", dataset, "--out", run, "--resume", "--backbone", "unet"], "backbone")
     check(["train", dataset, "--out", tmp_path / "none", "--resume"], "nothing to resume")
     check([*base, dataset, "--out", tmp_path / "r3", "--backbone", "transformer"], "--backbone")
+    check([*base, dataset, "--out", tmp_path / "r4", "--consecutive-windows", 0],
+          "consecutive_windows must be at least 1")  # fmt: skip
 
 
 def test_rollouts_during_training_feed_metrics_summary_and_plot(tmp_path, monkeypatch):

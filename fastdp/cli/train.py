@@ -90,6 +90,12 @@ def train_command(
         None, help="Batch size, per process under torchrun. (default: 128)"
     ),
     lr: float = typer.Option(None, help="AdamW learning rate. (default: 1e-4)"),
+    consecutive_windows: int = typer.Option(
+        None,
+        help="Draw batches as runs of this many neighbouring windows: they share observation "
+        "frames, which the encoder then runs once (faster steps). 1: independent windows, as "
+        "DP3. (default: 1)",
+    ),
     num_points: int = typer.Option(
         None,
         help="Points per cloud; fewer than stored: FPS. (default: all stored)",
@@ -168,6 +174,7 @@ def train_command(
             "epochs": epochs,
             "batch_size": batch_size,
             "lr": lr,
+            "consecutive_windows": consecutive_windows,
             "seed": seed,
             "device": device,
             "checkpoint_every": checkpoint_every,

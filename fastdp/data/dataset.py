@@ -158,8 +158,15 @@ class PointCloudDataset(torch.utils.data.Dataset):
     def __len__(self) -> int:
         return len(self.sampler)
 
-    def get_batch(self, indices: np.ndarray | torch.Tensor | list[int]) -> dict:
-        """Samples `indices` stacked on a new batch axis, like a collated DataLoader batch."""
+    def get_batch(
+        self, indices: np.ndarray | torch.Tensor | list[int], share_frames: bool = False
+    ) -> dict:
+        """Samples `indices` stacked on a new batch axis, like a collated DataLoader batch.
+
+        share_frames: obs["point_cloud"] holds each distinct frame of the batch once, (U, N, C),
+        and obs["frame_index"] (B, T_o) says which frame each window's step is; windows that
+        overlap (neighbouring steps, T_o > 1) then share frames, which the encoder runs once.
+        """
         idx = torch.as_tensor(np.asarray(indices), dtype=torch.int64).reshape(-1)  # (B,)
         if len(idx) and (int(idx.min()) < -len(self) or int(idx.max()) >= len(self)):
             raise IndexError(f"sample index out of range for a dataset of {len(self)}")
@@ -176,11 +183,15 @@ class PointCloudDataset(torch.utils.data.Dataset):
             self._arrays["agent_pos"],
             self._arrays["action"],
         )
+        obs = {"agent_pos": pos.index_select(0, obs_steps).view(batch, t_o, pos.shape[1])}
+        if share_frames:
+            frames, frame_index = torch.unique(obs_steps, return_inverse=True)
+            obs["point_cloud"] = pc.index_select(0, frames)  # (U, N, C)
+            obs["frame_index"] = frame_index.view(batch, t_o)
+        else:
+            obs["point_cloud"] = pc.index_select(0, obs_steps).view(batch, t_o, *pc.shape[1:])
         return {
-            "obs": {
-                "point_cloud": pc.index_select(0, obs_steps).view(batch, t_o, *pc.shape[1:]),
-                "agent_pos": pos.index_select(0, obs_steps).view(batch, t_o, pos.shape[1]),
-            },
+            "obs": obs,
             "action": act.index_select(0, act_steps).view(batch, t_p, act.shape[1]),
             "prior_action": act.index_select(0, prior_steps).view(batch, t_p, act.shape[1]),
             "prior_valid": self._prior_valid[idx],

@@ -38,7 +38,9 @@ class DP3Encoder(nn.Module):
     """DP3's encoder: per-point MLP, max-pool over points, projection; state MLP; concatenated.
 
     point_cloud (..., N, C) and agent_pos (B, D), normalized -> (B, out_dim), B the product of
-    the point cloud's leading axes; out_dim = 64 + 64.
+    the point cloud's leading axes; out_dim = 64 + 64. With frame_index (B,), point_cloud holds
+    distinct frames (U, N, C) and row b uses frame frame_index[b]: a frame that several rows
+    share (training windows that overlap) goes through the point MLP once.
     """
 
     def __init__(
@@ -71,7 +73,9 @@ class DP3Encoder(nn.Module):
     # False runs autograd through every point (benchmarks/train_throughput.py compares the two)
     backward_through_winners: bool = True
 
-    def forward(self, point_cloud: torch.Tensor, agent_pos: torch.Tensor) -> torch.Tensor:
+    def forward(
+        self, point_cloud: torch.Tensor, agent_pos: torch.Tensor, frame_index=None
+    ) -> torch.Tensor:
         num_points = self.num_points or point_cloud.shape[-2]
         # the points of all clouds as one (B N, C) matrix: each layer is one matmul
         x = point_cloud[..., : self.point_dim].reshape(-1, self.point_dim)
@@ -80,6 +84,8 @@ class DP3Encoder(nn.Module):
             pooled = self._pool_through_winners(x, num_points)
         else:
             pooled = self._pool(x, num_points)
+        if frame_index is not None:  # (U, C_out) -> (B, C_out)
+            pooled = pooled.index_select(0, frame_index)
         return torch.cat([self.point_proj(pooled), self.state_mlp(agent_pos)], dim=-1)
 
     def _pool(self, x: torch.Tensor, num_points: int) -> torch.Tensor:

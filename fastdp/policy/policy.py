@@ -48,17 +48,25 @@ def validate_config(config: PolicyConfig) -> None:
         check_unet_horizon(config.horizon, config.unet_down_dims)
 
 
-def _observation(obs: dict, config: PolicyConfig) -> tuple[torch.Tensor, torch.Tensor]:
-    """The last n_obs_steps of point_cloud (B, T, N, C) and agent_pos (B, T, D), shapes checked."""
+def _observation(obs: dict, config: PolicyConfig) -> tuple:
+    """(point_cloud, agent_pos, frame_index) for `encode`, shapes checked: the last n_obs_steps of
+    point_cloud (B, T, N, C) and agent_pos (B, T, D), frame_index None; or, where obs has a
+    "frame_index" (B, T_o) (`PointCloudDataset.get_batch(share_frames=True)`), point_cloud as the
+    distinct frames (U, N, C) the windows index into.
+    """
     for key in ("point_cloud", "agent_pos"):
         if key not in obs:
             raise FastDPError(f"observation has no '{key}' (keys: {sorted(obs)})")
     point_cloud, agent_pos = obs["point_cloud"], obs["agent_pos"]
+    frame_index = obs.get("frame_index")
     t_o, min_channels = config.n_obs_steps, 6 if config.use_rgb else 3
+    cloud_ok = point_cloud.ndim == 4 and point_cloud.shape[1] >= t_o
+    if frame_index is not None:
+        cloud_ok = point_cloud.ndim == 3 and tuple(frame_index.shape) == tuple(agent_pos.shape[:2])
+        cloud_ok = cloud_ok and agent_pos.shape[1] == t_o
     if (
-        point_cloud.ndim != 4
+        not cloud_ok
         or agent_pos.ndim != 3
-        or point_cloud.shape[1] < t_o
         or agent_pos.shape[1] < t_o
         or point_cloud.shape[-1] < min_channels
         or agent_pos.shape[-1] != config.agent_pos_dim
@@ -67,8 +75,11 @@ def _observation(obs: dict, config: PolicyConfig) -> tuple[torch.Tensor, torch.T
             f"the policy expects point_cloud (B, {t_o}, N, >={min_channels}) and agent_pos "
             f"(B, {t_o}, {config.agent_pos_dim}), got {tuple(point_cloud.shape)} and "
             f"{tuple(agent_pos.shape)}"
+            + ("" if frame_index is None else f" with frame_index {tuple(frame_index.shape)}")
         )
-    return point_cloud[:, -t_o:], agent_pos[:, -t_o:]
+    if frame_index is not None:
+        return point_cloud, agent_pos, frame_index
+    return point_cloud[:, -t_o:], agent_pos[:, -t_o:], None
 
 
 class FastDPPolicy(nn.Module):
@@ -117,19 +128,28 @@ class FastDPPolicy(nn.Module):
         )
 
     # ---- shared pieces (predict_action and the ONNX export run these) -------------------------
-    def encode_observation(self, point_cloud: torch.Tensor, agent_pos: torch.Tensor):
-        """Normalized point_cloud (B, T_o, N, C), agent_pos (B, T_o, D) -> (B, T_o * 128)."""
-        features = self.obs_encoder(point_cloud, agent_pos.flatten(0, 1))  # (B * T_o, F)
-        return features.reshape(point_cloud.shape[0], -1)  # (B, T_o * F)
+    def encode_observation(
+        self, point_cloud: torch.Tensor, agent_pos: torch.Tensor, frame_index=None
+    ):
+        """Normalized point_cloud (B, T_o, N, C), agent_pos (B, T_o, D) -> (B, T_o * 128).
+
+        frame_index (B, T_o): point_cloud is (U, N, C), the distinct frames the windows use.
+        """
+        frames = None if frame_index is None else frame_index.reshape(-1)  # (B * T_o,)
+        features = self.obs_encoder(point_cloud, agent_pos.flatten(0, 1), frames)  # (B * T_o, F)
+        return features.reshape(agent_pos.shape[0], -1)  # (B, T_o * F)
 
     def normalize_points(self, point_cloud: torch.Tensor) -> torch.Tensor:
         """Environment units -> [-1, 1] (the export folds this into the first point layer)."""
         return self.normalizer.normalize("point_cloud", point_cloud)
 
-    def encode(self, point_cloud: torch.Tensor, agent_pos: torch.Tensor) -> torch.Tensor:
-        """point_cloud (B, T_o, N, C), agent_pos (B, T_o, D), environment units -> (B, T_o * F)."""
+    def encode(self, point_cloud: torch.Tensor, agent_pos: torch.Tensor, frame_index=None):
+        """point_cloud (B, T_o, N, C), agent_pos (B, T_o, D), environment units -> (B, T_o * F).
+
+        frame_index: see encode_observation.
+        """
         agent_pos = self.normalizer.normalize("agent_pos", agent_pos)
-        return self.encode_observation(self.normalize_points(point_cloud), agent_pos)
+        return self.encode_observation(self.normalize_points(point_cloud), agent_pos, frame_index)
 
     def condition(self, features, prior=None, has_prior=None) -> torch.Tensor:
         """The denoiser's global condition (B, G) from observation features (B, F).

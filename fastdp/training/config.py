@@ -11,7 +11,7 @@ from fastdp.training.loggers import LOGGERS
 
 # TrainConfig fields a resumed run must keep (they define the optimisation it continues).
 RESUME_LOCKED = ("batch_size", "lr", "betas", "weight_decay", "lr_warmup_steps", "ema_power")
-RESUME_LOCKED += ("ema_max_decay", "seed", "val_ratio")
+RESUME_LOCKED += ("ema_max_decay", "seed", "val_ratio", "consecutive_windows")
 
 
 @dataclass(frozen=True)
@@ -27,6 +27,9 @@ class TrainConfig:
     ema_power: float = 0.75
     ema_max_decay: float = 0.9999
     seed: int = 0
+    # batches of runs of this many neighbouring windows, which share frames the encoder runs once
+    # (fastdp.training.loop.epoch_shard); 1: every window drawn on its own, as DP3 does
+    consecutive_windows: int = 1
     val_ratio: float = 0.0  # share of episodes held out for the validation loss
     checkpoint_every: int = 50  # epochs; `latest` follows, `final` is written at the end
     eval_every: int = 0  # epochs between rollouts of the EMA policy (0: no evaluation)
@@ -41,7 +44,8 @@ class TrainConfig:
     logger: str = "none"  # none | tensorboard | wandb (fastdp.training.loggers); absent in old runs
 
     def __post_init__(self) -> None:
-        for name in ("epochs", "batch_size", "checkpoint_every", "eval_episodes", "eval_workers"):
+        for name in ("epochs", "batch_size", "checkpoint_every", "eval_episodes", "eval_workers",
+                     "consecutive_windows"):  # fmt: skip
             if int(getattr(self, name)) < 1:
                 raise FastDPError(f"{name} must be at least 1, got {getattr(self, name)}")
         if self.eval_every < 0 or self.lr_warmup_steps < 0 or self.lr <= 0:

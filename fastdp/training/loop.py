@@ -36,16 +36,25 @@ class TrainResult:
 
 
 def epoch_shard(
-    n_samples: int, seed: int, epoch: int, rank: int, world: int, batch_size: int = 1
-) -> np.ndarray:
-    """This rank's sample order in `epoch`: a permutation seeded by (seed, epoch), padded by
-    repeating its start to whole batches on every rank, then every world-th entry from rank.
+    n_samples: int, seed: int, epoch: int, rank: int, world: int, batch_size: int = 1,
+    consecutive: int = 1,
+) -> np.ndarray:  # fmt: skip
+    """This rank's sample order in `epoch`, seeded by (seed, epoch): padded by repeating its start
+    to whole batches on every rank, then every world-th batch from rank.
 
-    Every batch is full (one shape for torch.compile) and each epoch visits every sample.
+    consecutive = R > 1: the order is a permutation of runs of R neighbouring samples (their
+    boundaries shifted by a seeded offset each epoch), so a batch holds windows that overlap and
+    share frames (`TrainConfig.consecutive_windows`). R = 1 is a plain permutation. Every batch
+    is full (one shape for torch.compile) and each epoch visits every sample.
     """
-    order = np.random.default_rng([seed, epoch]).permutation(n_samples)
+    rng = np.random.default_rng([seed, epoch])
+    offset = int(rng.integers(consecutive)) if consecutive > 1 else 0
+    starts = np.arange(-offset, n_samples, consecutive)  # (runs,)
+    order = (starts[rng.permutation(len(starts))][:, None] + np.arange(consecutive)).reshape(-1)
+    order = order[(order >= 0) & (order < n_samples)]  # the runs cut at either end
     per_rank = math.ceil(n_samples / (world * batch_size)) * batch_size
-    return np.resize(order, per_rank * world)[rank::world]
+    batches = np.resize(order, per_rank * world).reshape(-1, batch_size)
+    return batches[rank::world].reshape(-1)
 
 
 def protocol_score(success_rates: list[float]) -> float | None:
@@ -145,7 +154,7 @@ def train(
         with bar, contextlib.closing(logger):
             for epoch in range(counters.epoch, config.epochs):
                 order = epoch_shard(len(train_set), config.seed, epoch, ranks.rank, ranks.world,
-                                    config.batch_size)  # fmt: skip
+                                    config.batch_size, config.consecutive_windows)  # fmt: skip
                 record = _train_epoch(opt, train_set, order, counters, bar, run, device, ranks)
                 done = counters.epoch = epoch + 1
                 if config.budget_minutes:
@@ -295,7 +304,7 @@ def _train_epoch(
     epoch_start, loss_sum = time.perf_counter(), 0.0
     for first in range(0, len(order), batch_size):
         indices = order[first : first + batch_size]
-        batch = to_device(train_set.get_batch(indices), device)
+        batch = to_device(train_set.get_batch(indices, share_frames=True), device)
         loss = train_step(opt.model, opt.policy, batch, opt.optimizer, opt.scheduler, opt.ema,
                           ranks.world)  # fmt: skip
         if not math.isfinite(loss):
