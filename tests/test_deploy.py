@@ -42,13 +42,23 @@ def _obs(inputs):
     return {k: inputs[k] for k in ("point_cloud", "agent_pos")}
 
 
+def _weights(model: onnx.ModelProto) -> dict[str, onnx.TensorProto]:
+    """The constant tensors of a graph by name: its initializers and its Constant nodes' values
+    (the DDIM steps' coefficients are Constant nodes)."""
+    weights = {t.name: t for t in model.graph.initializer}
+    for node in model.graph.node:
+        if node.op_type == "Constant" and node.attribute[0].name == "value":
+            weights[node.output[0]] = node.attribute[0].t
+    return weights
+
+
 def _shrunk_cases(model: onnx.ModelProto):
     """(node name, op, input name) for every weight input of every fastdp node."""
-    initializers = {t.name for t in model.graph.initializer}
+    weights = _weights(model)
     for node in model.graph.node:
         if node.domain == DOMAIN:
             for name in node.input[1:]:
-                if name in initializers:
+                if name in weights:
                     yield node.name, node.op_type, name
 
 
@@ -59,8 +69,8 @@ LEGACY_FUSED = Path(__file__).parent / "data" / "legacy" / "mamba-fused" / "poli
 def test_each_shrunk_weight_of_each_custom_op_is_refused(export, fused, tmp_path):
     """The issue's report: shrink one weight of a fused export (its last axis to 1 value, eps to
     none) and the file is refused with the op and node named, never a NaN or an action. Today's
-    exports use FiLMMambaLayer and HeadConv; older ones (tests/data/legacy) MambaInner, still
-    registered."""
+    exports use FiLMMambaLayer, DenoiserHead and DDIMStep; older ones (tests/data/legacy)
+    MambaInner, still registered."""
     path, inputs, _, _ = fused
     if export == "legacy":
         path = LEGACY_FUSED
@@ -69,14 +79,16 @@ def test_each_shrunk_weight_of_each_custom_op_is_refused(export, fused, tmp_path
     model = onnx.load(str(path))
     cases = list(_shrunk_cases(model))
     ops = {op for _, op, _ in cases}
-    layer_ops = {"FiLMMambaLayer", "HeadConv"} if export == "today" else {"MambaInner"}
+    today = {"FiLMMambaLayer", "DenoiserHead", "DDIMStep"}
+    layer_ops = today if export == "today" else {"MambaInner"}
     assert ops == {*layer_ops, "PointNormRelu", "PointNormMaxRelu"} and len(cases) >= 20
     for node_name, op, name in cases:
         edited = onnx.load(str(path))
-        tensor = next(t for t in edited.graph.initializer if t.name == name)
+        tensor = _weights(edited)[name]
         value = numpy_helper.to_array(tensor)
         keep = 1 if value.shape[-1] > 1 else 0
-        tensor.CopyFrom(numpy_helper.from_array(np.ascontiguousarray(value[..., :keep]), name))
+        shrunk = numpy_helper.from_array(np.ascontiguousarray(value[..., :keep]), tensor.name)
+        tensor.CopyFrom(shrunk)
         bad = tmp_path / "bad.onnx"
         onnx.save(edited, str(bad))
         with pytest.raises(FastDPError) as caught:
@@ -93,7 +105,7 @@ FUZZ = textwrap.dedent(
     from onnx import TensorProto, helper
     from fastdp.deploy.ops import DOMAIN, library_path
     ARITY = {"MambaInner": 8, "PointNormRelu": 5, "PointNormMaxRelu": 5, "FiLMMambaLayer": 15,
-             "HeadConv": 3, "Mish": 1}
+             "HeadConv": 3, "Mish": 1, "DenoiserHead": 8, "DDIMStep": 3}
     rng = np.random.default_rng(0)
     options = ort.SessionOptions()
     options.register_custom_ops_library(str(library_path()))

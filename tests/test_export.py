@@ -3,6 +3,7 @@ bad input, the CLI. Tiny configs keep each export to a few seconds."""
 
 from __future__ import annotations
 
+import copy
 import json
 import subprocess
 import sys
@@ -563,6 +564,77 @@ def test_fused_head_conv_and_mish_ops_equal_the_backbone_forms(length, hidden, o
         got = _custom_op_session("Mish", {"x": shape}).run(None, {"x": values.reshape(shape)})[0]
         reference = torch.nn.functional.mish(torch.from_numpy(values)).numpy().reshape(shape)
         np.testing.assert_allclose(got, reference, rtol=1e-6, atol=1e-7)
+
+
+@pytest.mark.parametrize("length, hidden", [(8, 32), (5, 20)])  # 20: part panels, part tiles
+def test_fused_denoiser_head_op_equals_head_out_and_refuses_shrunk_inputs(length, hidden):
+    """DenoiserHead is FastDPBackbone.head_out (norm_f, head conv, mish, linear head); each input
+    shrunk (and an even kernel) is refused."""
+    from onnxruntime.capi.onnxruntime_pybind11_state import InvalidArgument
+
+    from fastdp.export.forms import FusedFastDPBackbone, _as, _copy_tree
+    from fastdp.policy.mamba import FastDPBackbone
+
+    torch.manual_seed(length)
+    backbone = FastDPBackbone(4, 8, hidden_dim=hidden, n_layers=1).eval()
+    with torch.no_grad():
+        for param in backbone.parameters():
+            param.add_(torch.randn_like(param) * 0.3)
+        x = torch.randn(2, length, hidden) * 2
+        expected = backbone.head_out(x).numpy()
+        form = _as(_copy_tree(backbone), FusedFastDPBackbone, [10, 0], length)
+        inputs = {
+            "x": x, "norm_w": backbone.norm_f.weight, "norm_b": backbone.norm_f.bias,
+            "eps": form.norm_f_eps, "conv_p": form.head_weight_p, "conv_b": backbone.head_conv.bias,
+            "head_w": form.head_w, "head_b": backbone.head.bias,
+        }  # fmt: skip
+    inputs = {k: np.ascontiguousarray(v.detach().numpy(), np.float32) for k, v in inputs.items()}
+    session = _custom_op_session("DenoiserHead", {k: v.shape for k, v in inputs.items()})
+    np.testing.assert_allclose(session.run(None, inputs)[0], expected, rtol=1e-5, atol=1e-5)
+    bad_cases = [{**inputs, "conv_p": inputs["conv_p"][:, : 2 * hidden]}]  # an even kernel
+    for name, value in inputs.items():
+        keep = 1 if value.shape[-1] > 1 else 0
+        bad_cases.append({**inputs, name: np.ascontiguousarray(value[..., :keep])})
+    for bad in bad_cases:
+        session = _custom_op_session("DenoiserHead", {k: v.shape for k, v in bad.items()})
+        with pytest.raises(InvalidArgument, match=r"fastdp op DenoiserHead \(node ''\): "):
+            session.run(None, bad)
+
+
+@pytest.mark.parametrize("prediction_type", ["sample", "epsilon"])
+@pytest.mark.parametrize("clip_sample", [True, False])
+def test_fused_ddim_step_op_equals_the_scheduler_step(prediction_type, clip_sample):
+    """DDIMStep is DDIMScheduler.step (x0 beyond the clip range too, the last step's final
+    alpha); unsound coefficients and shrunk inputs are refused."""
+    from onnxruntime.capi.onnxruntime_pybind11_state import InvalidArgument
+
+    from fastdp.export.forms import FusedDDIMScheduler, _as
+    from fastdp.policy.scheduler import DDIMScheduler
+
+    scheduler = DDIMScheduler(clip_sample=clip_sample, prediction_type=prediction_type)
+    fused = _as(copy.copy(scheduler), FusedDDIMScheduler)
+    rng = np.random.default_rng(3)
+    model_output = (rng.normal(size=(2, 8, 4)) * 2).astype(np.float32)
+    sample = rng.normal(size=(2, 8, 4)).astype(np.float32)
+    shapes = {"model_output": (2, 8, 4), "sample": (2, 8, 4), "coefficients": (6,)}
+    session = _custom_op_session("DDIMStep", shapes)
+    for t, prev in [(90, 80), (30, 22), (8, 0), (0, -1)]:
+        m, x = torch.from_numpy(model_output), torch.from_numpy(sample)
+        expected = scheduler.step(m, t, x, prev).numpy()
+        coefficients = fused.coefficients(t, prev).numpy()
+        feeds = {"model_output": model_output, "sample": sample, "coefficients": coefficients}
+        got = session.run(None, feeds)[0]
+        np.testing.assert_allclose(got, expected, rtol=1e-6, atol=1e-6)
+    for bad_value in (0.0, np.nan, 2.0):  # a_t = 0, NaN, prediction 2
+        bad = {**feeds, "coefficients": coefficients.copy()}
+        bad["coefficients"][0 if bad_value != 2.0 else 5] = bad_value
+        with pytest.raises(InvalidArgument, match=r"fastdp op DDIMStep \(node ''\): "):
+            session.run(None, bad)
+    for name in shapes:
+        bad = {**feeds, name: np.ascontiguousarray(feeds[name][..., :1])}
+        session = _custom_op_session("DDIMStep", {k: v.shape for k, v in bad.items()})
+        with pytest.raises(InvalidArgument, match=r"fastdp op DDIMStep \(node ''\): "):
+            session.run(None, bad)
 
 
 @pytest.mark.parametrize("channels", [64, 20])  # 20: not a full block

@@ -13,11 +13,12 @@ function as the piece it replaces (the numbers behind each choice are in docs/de
   mish([step_embedding, cond]) = [mish(step_embedding), mish(cond)], and the step-embedding half is
   a constant for a fixed schedule;
 - fused: each FiLM-Mamba layer (FiLM, LayerNorm, in_proj, the Mamba block's inner part, out_proj,
-  residual) is one `ai.fastdp::FiLMMambaLayer` node, the head conv one `HeadConv` node, every
-  mish one `Mish` node, and each point layer's bias + LayerNorm + ReLU (the last one with the
-  max-pool) one `PointNorm*` node (the custom ops of fastdp/deploy/ops/fastdp_ops.c).
-  `_FusedMambaInner` (one `MambaInner` node per block, what exports before FiLMMambaLayer used)
-  stays for its tests: the op is registered for old files.
+  residual) is one `ai.fastdp::FiLMMambaLayer` node, the head (norm_f, head conv, mish, linear)
+  one `DenoiserHead` node, each DDIM update one `DDIMStep` node, every other mish one `Mish`
+  node, and each point layer's bias + LayerNorm + ReLU (the last one with the max-pool) one
+  `PointNorm*` node (the custom ops of fastdp/deploy/ops/fastdp_ops.c). `MambaInnerNode` (one
+  `MambaInner` node per block, what exports before FiLMMambaLayer used) stays for its tests: the
+  op is registered for old files, as `HeadConv` (the head conv alone) is.
 """
 
 from __future__ import annotations
@@ -29,9 +30,18 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
-from fastdp.deploy.ops import DOMAIN, OP_TYPE
+from fastdp.export.nodes import (
+    DDIMStepNode,
+    DenoiserHeadNode,
+    FiLMMambaLayerNode,
+    MambaInnerNode,
+    MishNode,
+    PointNormMaxReluNode,
+    PointNormReluNode,
+)
 from fastdp.policy.encoder import PointMLPLayer
 from fastdp.policy.mamba import FastDPBackbone, FiLMMambaLayer, MambaBlock
+from fastdp.policy.scheduler import DDIMScheduler
 
 SOFTPLUS_LINEAR_ABOVE = 20.0  # as torch.nn.functional.softplus's threshold
 MISH_SATURATES_ABOVE = 20.0  # tanh(softplus(x)) == 1 in float32 beyond this
@@ -59,93 +69,9 @@ class MishExpDiv(nn.Module):
         return mish_exp_div(x)
 
 
-# ---- the custom ops: a torch forward for shapes while tracing, and their ONNX node -------------
-def _typed_like(out, like, sizes):
-    """Give a custom-op output `like`'s dtype with `sizes` (None: dynamic) for ONNX shape checks."""
-    out.setType(like.type().with_sizes(sizes))
-    return out
-
-
-class _FusedMambaInner(torch.autograd.Function):
-    """`MambaBlock.inner` as one `ai.fastdp::MambaInner` node when traced. In torch the output is
-    `stock`, the stock block's own result, which the node does not read (so the traced stock ops
-    are dead code and dropped). Node inputs: xz (B, L, 2D); conv_t (K, D), conv_b (D);
-    x_proj (R + 2N, D); dt_proj_t (R, D), dt_bias (D); A2 = A^T log2(e) (N, D); D (D)."""
-
-    @staticmethod
-    def forward(ctx, stock, xz, conv_t, conv_b, x_proj, dt_proj_t, dt_bias, A2, D):
-        return stock
-
-    @staticmethod
-    def symbolic(g, stock, xz, conv_t, conv_b, x_proj, dt_proj_t, dt_bias, A2, D):
-        out = g.op(f"{DOMAIN}::{OP_TYPE}", xz, conv_t, conv_b, x_proj, dt_proj_t, dt_bias, A2, D)
-        sizes = xz.type().varyingSizes()  # (B, L, 2D) -> (B, L, D)
-        return _typed_like(out, xz, [*sizes[:-1], D.type().varyingSizes()[0]])
-
-
-class _FusedFiLMMambaLayer(torch.autograd.Function):
-    """`FiLMMambaLayer.forward` as one `ai.fastdp::FiLMMambaLayer` node when traced; in torch the
-    output is `stock`, the layer's own result (dead code in the graph, as for _FusedMambaInner).
-    Node inputs: x (B, L, H); scale = 1 + FiLM scale, shift (B, 1, H); the LayerNorm's weight,
-    bias (H) and eps (1); in_proj_p; MambaInner's inputs conv_t ... D, but x_proj_p; out_proj_p
-    (in_proj_p, x_proj_p, out_proj_p: the projections' (in, out) weights as `column_panels`)."""
-
-    @staticmethod
-    def forward(ctx, stock, *inputs):
-        return stock
-
-    @staticmethod
-    def symbolic(g, stock, x, *weights):
-        out = g.op(f"{DOMAIN}::FiLMMambaLayer", x, *weights)
-        return _typed_like(out, x, x.type().varyingSizes())
-
-
-class _PointNormRelu(torch.autograd.Function):
-    """relu(LayerNorm(x + bias)) of (M, C) rows: the `ai.fastdp::PointNormRelu` node when traced
-    (one pass instead of onnxruntime's Gemm bias, LayerNormalization and Relu); torch otherwise."""
-
-    @staticmethod
-    def forward(ctx, x, bias, weight, norm_bias, eps):
-        return F.relu(F.layer_norm(x + bias, x.shape[-1:], weight, norm_bias, float(eps[0])))
-
-    @staticmethod
-    def symbolic(g, x, bias, weight, norm_bias, eps):
-        out = g.op(f"{DOMAIN}::PointNormRelu", x, bias, weight, norm_bias, eps)
-        return _typed_like(out, x, x.type().varyingSizes())
-
-
-class _PointNormMaxRelu(torch.autograd.Function):
-    """relu(max over points of LayerNorm(x + bias)), x (F, P, C) -> (F, C): DP3's last point
-    layer and max-pool as the `ai.fastdp::PointNormMaxRelu` node when traced; torch otherwise."""
-
-    @staticmethod
-    def forward(ctx, x, bias, weight, norm_bias, eps):
-        normed = F.layer_norm(x + bias, x.shape[-1:], weight, norm_bias, float(eps[0]))
-        return F.relu(normed.amax(dim=1))
-
-    @staticmethod
-    def symbolic(g, x, bias, weight, norm_bias, eps):
-        out = g.op(f"{DOMAIN}::PointNormMaxRelu", x, bias, weight, norm_bias, eps)
-        sizes = x.type().varyingSizes()
-        return _typed_like(out, x, [sizes[0], sizes[2]])
-
-
-class _FusedMish(torch.autograd.Function):
-    """mish as one `ai.fastdp::Mish` node when traced (instead of Clip, Exp and 5 arithmetic
-    nodes); mish_exp_div in torch."""
-
-    @staticmethod
-    def forward(ctx, x):
-        return mish_exp_div(x)
-
-    @staticmethod
-    def symbolic(g, x):
-        return _typed_like(g.op(f"{DOMAIN}::Mish", x), x, x.type().varyingSizes())
-
-
 def fused_mish(x: torch.Tensor) -> torch.Tensor:
     """mish, traced as the `ai.fastdp::Mish` node."""
-    return _FusedMish.apply(x)
+    return MishNode.apply(mish_exp_div(x), x)
 
 
 class FusedMish(nn.Module):
@@ -153,21 +79,6 @@ class FusedMish(nn.Module):
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
         return fused_mish(x)
-
-
-class _FusedHeadConv(torch.autograd.Function):
-    """FastDP's head conv1d ("same" padding) over the tokens as one `ai.fastdp::HeadConv` node
-    when traced; `stock` (the export form's matmuls) in torch. Node inputs: x (B, L, H);
-    weight_p, the (K H, H_out) window weight as `column_panels`; bias (H_out)."""
-
-    @staticmethod
-    def forward(ctx, stock, x, weight_p, bias):
-        return stock
-
-    @staticmethod
-    def symbolic(g, stock, x, weight_p, bias):
-        out = g.op(f"{DOMAIN}::HeadConv", x, weight_p, bias)
-        return _typed_like(out, x, [*x.type().varyingSizes()[:-1], bias.type().varyingSizes()[0]])
 
 
 # ---- export forms of the policy's modules ------------------------------------------------------
@@ -179,12 +90,12 @@ class FusedPointMLPLayer(PointMLPLayer):
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
         args = (self.linear.bias, self.norm.weight, self.norm.bias, self.eps)
-        return _PointNormRelu.apply(F.linear(x, self.linear.weight), *args)
+        return PointNormReluNode.apply(F.linear(x, self.linear.weight), *args)
 
     def max_over_points(self, x: torch.Tensor, num_points: int) -> torch.Tensor:
         x = F.linear(x, self.linear.weight).reshape(-1, num_points, self.linear.out_features)
         args = (self.linear.bias, self.norm.weight, self.norm.bias, self.eps)
-        return _PointNormMaxRelu.apply(x, *args)
+        return PointNormMaxReluNode.apply(x, *args)
 
 
 class ExportMambaBlock(MambaBlock):
@@ -210,7 +121,7 @@ class FusedMambaBlock(ExportMambaBlock):
     def _setup(self, length: int) -> None:
         super()._setup(length)
         A_t = -torch.exp(self.A_log.detach()).T  # (N, d_inner)
-        fused = {  # the custom op's layouts (see _FusedMambaInner)
+        fused = {  # the custom op's layouts (see MambaInnerNode)
             "conv_t": self.conv1d.weight[:, 0, :].T,
             "x_proj_w": self.x_proj.weight,
             "dt_proj_t": self.dt_proj.weight.T,
@@ -220,7 +131,7 @@ class FusedMambaBlock(ExportMambaBlock):
             self.register_buffer(name, value.detach().contiguous())
 
     def inner(self, xz: torch.Tensor, A: torch.Tensor) -> torch.Tensor:
-        return _FusedMambaInner.apply(
+        return MambaInnerNode.apply(
             super().inner(xz, A), xz, self.conv_t, self.conv1d.bias, self.x_proj_w, self.dt_proj_t,
             self.dt_proj.bias, self.A2, self.D,
         )  # fmt: skip
@@ -240,7 +151,7 @@ class FusedFiLMMambaLayer(FiLMMambaLayer):
     def forward(self, x: torch.Tensor, film, A: torch.Tensor | None = None) -> torch.Tensor:
         scale, shift = film  # each (B, 1, H)
         m = self.mixer
-        return _FusedFiLMMambaLayer.apply(
+        return FiLMMambaLayerNode.apply(
             super().forward(x, film, A), x, scale, shift, self.norm.weight, self.norm.bias,
             self.eps, self.in_proj_p, m.conv_t, m.conv1d.bias, self.x_proj_p, m.dt_proj_t,
             m.dt_proj.bias, m.A2, m.D, self.out_proj_p,
@@ -305,17 +216,43 @@ def column_panels(weight: torch.Tensor, width: int = PANEL) -> torch.Tensor:
 
 
 class FusedFastDPBackbone(ExportFastDPBackbone):
-    """ExportFastDPBackbone with mish and the head conv as fastdp custom ops."""
+    """ExportFastDPBackbone with mish and the head (norm_f, head conv, mish, linear) as fastdp
+    custom ops."""
 
     act = staticmethod(fused_mish)
 
     def _setup(self, timesteps: list[int], horizon: int) -> None:
         super()._setup(timesteps, horizon)
+        self.register_buffer("norm_f_eps", torch.tensor([self.norm_f.eps], dtype=torch.float32))
         self.register_buffer("head_weight_p", column_panels(self.head_weight))
+        self.register_buffer("head_w", self.head.weight.detach().T.contiguous())
 
-    def head_conv_tokens(self, x: torch.Tensor) -> torch.Tensor:
-        stock = super().head_conv_tokens(x)
-        return _FusedHeadConv.apply(stock, x, self.head_weight_p, self.head_conv.bias)
+    def head_out(self, x: torch.Tensor) -> torch.Tensor:
+        return DenoiserHeadNode.apply(
+            super().head_out(x), x, self.norm_f.weight, self.norm_f.bias, self.norm_f_eps,
+            self.head_weight_p, self.head_conv.bias, self.head_w, self.head.bias,
+        )  # fmt: skip
+
+
+class FusedDDIMScheduler(DDIMScheduler):
+    """DDIMScheduler whose `step` is the `ai.fastdp::DDIMStep` custom op (8 stock nodes)."""
+
+    def _setup(self) -> None:
+        pass
+
+    def coefficients(self, timestep: int, prev_timestep: int) -> torch.Tensor:
+        """The DDIMStep node's coefficients (6) of the step timestep -> prev_timestep."""
+        a_t, b_t, a_prev = self.step_coefficients(timestep, prev_timestep)
+        clip = self.clip_sample_range if self.clip_sample else math.inf
+        epsilon = float(self.prediction_type == "epsilon")
+        values = [a_t, b_t, a_prev, math.sqrt(1 - a_prev * a_prev), clip, epsilon]
+        return torch.tensor(values, dtype=torch.float32)
+
+    def step(self, model_output, timestep, sample, prev_timestep):
+        return DDIMStepNode.apply(
+            super().step(model_output, timestep, sample, prev_timestep), model_output, sample,
+            self.coefficients(timestep, prev_timestep),
+        )  # fmt: skip
 
 
 def _causal_conv_band(conv: nn.Conv1d, length: int) -> torch.Tensor:
@@ -400,6 +337,8 @@ def for_export(policy, timesteps: list[int], fused: bool = False):
                 _as(layer, FusedFiLMMambaLayer)
         backbone = FusedFastDPBackbone if fused else ExportFastDPBackbone
         _as(export.model, backbone, timesteps, horizon)  # before Mish is swapped
+        if fused:  # a copy: the policy keeps its own scheduler
+            export.scheduler = _as(copy.copy(policy.scheduler), FusedDDIMScheduler)
     for parent in export.modules():  # per module: nothing global is patched
         for name, child in list(parent.named_children()):
             if isinstance(child, nn.Mish):

@@ -6,7 +6,8 @@ directly (no sub-module calls) because at batch 1 and 8 tokens the cost is per o
 
 The pieces that the ONNX export replaces by another form of the same function are methods or
 attributes of their module (`MambaBlock.causal_conv`, `.softplus`, `.inner`, `.project_out`;
-`FastDPBackbone.prepare`, `.head_conv_tokens`, `.act`): fastdp/export/forms.py swaps exactly those.
+`FastDPBackbone.prepare`, `.head_conv_tokens`, `.head_out`, `.act`): fastdp/export/forms.py swaps
+exactly those.
 """
 
 from __future__ import annotations
@@ -193,6 +194,11 @@ class FastDPBackbone(nn.Module):
         x = F.linear(sample, self.action_encoder.weight, self.action_encoder.bias)  # (B, T, H)
         for i, (layer, film) in enumerate(zip(self.layers, films, strict=True)):
             x = layer(x, film, None if As is None else As[i])
+        return self.head_out(x)
+
+    def head_out(self, x: torch.Tensor) -> torch.Tensor:
+        """The last layer's output (B, T, H) -> the model output (B, T, A): norm_f, head conv and
+        act, linear head."""
         norm = self.norm_f
         x = F.layer_norm(x, norm.normalized_shape, norm.weight, norm.bias, norm.eps)
         x = self.act(self.head_conv_tokens(x))

@@ -375,6 +375,63 @@ static int mish_check(const int64_t dims[][MAX_DIMS], const int *rank, char *why
     return 1;
 }
 
+/* DenoiserHead: FastDPBackbone.head_out (norm_f, head conv, mish, the linear head) */
+static const char *const head_names[] = {"x", "norm_w", "norm_b", "eps",
+                                         "conv_p", "conv_b", "head_w", "head_b"};
+static const int head_ranks[] = {3, 1, 1, 1, 3, 1, 2, 1};
+
+static int head_check(const int64_t dims[][MAX_DIMS], const int *rank, char *why, size_t size) {
+    Agreed H = {-1, ""}, Hc = {-1, ""}, A = {-1, ""}, width = {-1, ""};
+    Agreed conv_panels = {-1, ""}, rows = {-1, ""};
+    int ok = agree(&H, DIM(0, 2), 1, "H (the model width)", "x", why, size);
+    ok = ok && agree(&H, DIM(1, 0), 1, "H (the model width)", "norm_w", why, size);
+    ok = ok && agree(&H, DIM(2, 0), 1, "H (the model width)", "norm_b", why, size);
+    ok = ok && agree(&conv_panels, DIM(4, 0), 1, "the number of panels", "conv_p", why, size);
+    ok = ok && agree(&rows, DIM(4, 1), 1, "K H (window rows)", "conv_p", why, size);
+    ok = ok && agree(&width, DIM(4, 2), PANEL, "the panel width", "conv_p", why, size);
+    ok = ok && agree(&Hc, DIM(5, 0), 1, "the conv's output channels", "conv_b", why, size);
+    ok = ok && agree(&Hc, DIM(6, 0), 1, "the conv's output channels", "head_w", why, size);
+    ok = ok && agree(&A, DIM(6, 1), 1, "the action size", "head_w", why, size);
+    ok = ok && agree(&A, DIM(7, 0), 1, "the action size", "head_b", why, size);
+    if (ok && width.value > PANEL) {
+        snprintf(why, size, "input conv_p must be panels of %d columns, got %lld", PANEL,
+                 (long long)width.value);
+        ok = 0;
+    }
+    ok = ok && panels_fit(conv_panels.value, Hc.value, "conv_p", why, size);
+    if (ok && rows.value >= 0 && H.value >= 0 &&
+        (rows.value % H.value || (rows.value / H.value) % 2 == 0)) {
+        snprintf(why, size, "input conv_p has %lld rows: not an odd kernel size times H = %lld",
+                 (long long)rows.value, (long long)H.value);
+        ok = 0;
+    }
+    if (ok && DIM(3, 0) >= 0 && DIM(3, 0) != 1) {
+        snprintf(why, size, "input eps must hold 1 value, got %lld", (long long)DIM(3, 0));
+        ok = 0;
+    }
+    return ok;
+}
+
+/* DDIMStep: one DDIMScheduler.step; coefficients (6) as kernels.h's ddim_step reads them */
+static const char *const ddim_names[] = {"model_output", "sample", "coefficients"};
+static const int ddim_ranks[] = {3, 3, 1};
+
+static int ddim_check(const int64_t dims[][MAX_DIMS], const int *rank, char *why, size_t size) {
+    static const char *const axes[] = {"the batch size", "the horizon", "the action size"};
+    int ok = 1;
+    for (int j = 0; ok && j < 3; ++j) {
+        Agreed n = {-1, ""};
+        ok = agree(&n, DIM(0, j), 0, axes[j], "model_output", why, size) &&
+             agree(&n, DIM(1, j), 0, axes[j], "sample", why, size);
+    }
+    if (ok && DIM(2, 0) >= 0 && DIM(2, 0) != 6) {
+        snprintf(why, size, "input coefficients must hold 6 values, got %lld",
+                 (long long)DIM(2, 0));
+        ok = 0;
+    }
+    return ok;
+}
+
 /* the rank and size checks of `op` on `in`; NULL when they pass */
 static OrtStatus *check_inputs(const Kernel *kernel, const Inputs *in) {
     char why[320];
@@ -571,6 +628,52 @@ static OrtStatus *point_norm_max_relu_compute(void *kernel_ptr, void *context) {
     return NULL;
 }
 
+/* DenoiserHead: x (B, L, H), norm_w, norm_b (H), eps (1), conv_p (ceil(H_c / 24), K H, 24),
+   conv_b (H_c), head_w (H_c, A), head_b (A) -> (B, L, A) */
+static OrtStatus *denoiser_head_compute(void *kernel_ptr, void *context) {
+    const Kernel *kernel = (const Kernel *)kernel_ptr;
+    Inputs in;
+    OrtStatus *status = read_inputs(kernel, context, &in);
+    if (!status) status = check_eps(kernel, in.data[3][0]);
+    if (status) return status;
+    const int64_t B = in.dims[0][0], L = in.dims[0][1], H = in.dims[0][2];
+    const HeadWeights w = {in.data[1], in.data[2], in.data[4], in.data[5], in.data[6],
+                           in.data[7], in.data[3][0], in.dims[4][1] / H, in.dims[5][0],
+                           in.dims[7][0]};
+    const int64_t out_dims[3] = {B, L, w.actions};
+    float *y = NULL;
+    if ((status = output(kernel, context, out_dims, 3, &y))) return status;
+    if (B * L == 0) return NULL;
+    float *work = (float *)malloc(head_scratch_floats(L, H, &w) * sizeof(float)); /* per call */
+    if (!work) return fail(ORT_FAIL, kernel->op->name, kernel->node, "out of memory");
+    FLUSHED(denoiser_head(B, L, H, in.data[0], &w, y, work));
+    free(work);
+    return NULL;
+}
+
+/* DDIMStep: model_output, sample (B, T, A), coefficients (6) -> the sample at the previous
+   timestep (B, T, A); coefficients a_t, b_t > 0, a_prev, b_prev >= 0 finite, clip > 0 (inf:
+   none), prediction 0 or 1, else refused */
+static OrtStatus *ddim_step_compute(void *kernel_ptr, void *context) {
+    const Kernel *kernel = (const Kernel *)kernel_ptr;
+    Inputs in;
+    OrtStatus *status = read_inputs(kernel, context, &in);
+    if (status) return status;
+    const float *c = in.data[2];
+    int sound = c[0] > 0.0f && c[1] > 0.0f && c[2] >= 0.0f && c[3] >= 0.0f && c[4] > 0.0f &&
+                (c[5] == 0.0f || c[5] == 1.0f); /* false for NaN */
+    for (int i = 0; i < 4; ++i) sound = sound && c[i] - c[i] == 0.0f; /* finite */
+    if (!sound)
+        return fail(ORT_INVALID_ARGUMENT, kernel->op->name, kernel->node,
+                    "input coefficients must be a_t, b_t > 0, a_prev, b_prev >= 0 (finite), "
+                    "clip > 0 and prediction 0 or 1");
+    float *y = NULL;
+    if ((status = output(kernel, context, in.dims[0], 3, &y))) return status;
+    const int64_t n = in.dims[0][0] * in.dims[0][1] * in.dims[0][2];
+    ddim_step(n, in.data[0], in.data[1], c, y);
+    return NULL;
+}
+
 /* at session creation: the node's name, and the checks on the inputs that are constants (the
    weights), so that a malformed file is refused when it is loaded */
 static OrtStatus *create_kernel(const OrtCustomOp *base, const void *api, const void *info,
@@ -639,6 +742,8 @@ static const FastdpOp ops[] = {
               layer_check),
     FASTDP_OP("HeadConv", 3, head_conv_compute, head_conv_names, head_conv_ranks, head_conv_check),
     FASTDP_OP("Mish", 1, mish_compute, mish_names, mish_ranks, mish_check),
+    FASTDP_OP("DenoiserHead", 8, denoiser_head_compute, head_names, head_ranks, head_check),
+    FASTDP_OP("DDIMStep", 3, ddim_step_compute, ddim_names, ddim_ranks, ddim_check),
 };
 
 /* the entry point onnxruntime calls from SessionOptions.register_custom_ops_library */

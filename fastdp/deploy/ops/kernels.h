@@ -371,29 +371,41 @@ static void mamba_inner(const Shape *s, const float *xz, const float *conv_w, co
     }
 }
 
-/* out = LayerNorm(x + bias) of one row of C: partial sums in BLOCK lanes (vectorized) */
+/* the sum of v's 8 lanes as a tree (3 dependent adds, not 7) */
+static inline float sum8(f8 v) {
+    float t[8];
+    memcpy(t, &v, sizeof t);
+    return ((t[0] + t[4]) + (t[1] + t[5])) + ((t[2] + t[6]) + (t[3] + t[7]));
+}
+
+/* out = LayerNorm(x + bias) of one row of C: two passes (mean, then the squares about it), each
+   in two 8-lane accumulators summed as a tree: the row's latency chain, not its loads, is what
+   costs at C = 64..256 (16 serial adds per sum made the DP3 norms ~3x slower) */
 static inline void bias_layer_norm(int64_t C, const float *restrict x, const float *restrict bias,
                                    const float *restrict gamma, const float *restrict beta,
                                    float eps, float *restrict out) {
-    float partial[BLOCK] = {0}, total = 0.0f;
+    f8 s0 = {0}, s1 = {0};
     int64_t c = 0;
-    for (; c + BLOCK <= C; c += BLOCK)
-        for (int64_t j = 0; j < BLOCK; ++j) partial[j] += (out[c + j] = x[c + j] + bias[c + j]);
+    for (; c + 16 <= C; c += 16) {
+        const f8 v0 = load8(x + c) + load8(bias + c), v1 = load8(x + c + 8) + load8(bias + c + 8);
+        memcpy(out + c, &v0, sizeof v0);
+        memcpy(out + c + 8, &v1, sizeof v1);
+        s0 += v0, s1 += v1;
+    }
+    float total = 0.0f;
     for (; c < C; ++c) total += (out[c] = x[c] + bias[c]);
-    for (int64_t j = 0; j < BLOCK; ++j) total += partial[j];
-    const float mean = total / (float)C;
-    float squares[BLOCK] = {0}, square_total = 0.0f;
-    for (c = 0; c + BLOCK <= C; c += BLOCK)
-        for (int64_t j = 0; j < BLOCK; ++j) {
-            const float v = out[c + j] - mean;
-            squares[j] += v * v;
-        }
+    const float mean = (total + sum8(s0 + s1)) / (float)C;
+    f8 q0 = {0}, q1 = {0};
+    for (c = 0; c + 16 <= C; c += 16) {
+        const f8 v0 = load8(out + c) - mean, v1 = load8(out + c + 8) - mean;
+        q0 += v0 * v0, q1 += v1 * v1;
+    }
+    float square_total = 0.0f;
     for (; c < C; ++c) square_total += (out[c] - mean) * (out[c] - mean);
-    for (int64_t j = 0; j < BLOCK; ++j) square_total += squares[j];
+    square_total += sum8(q0 + q1);
     const float inv = 1.0f / __builtin_sqrtf(square_total / (float)C + eps);
     for (c = 0; c < C; ++c) out[c] = (out[c] - mean) * inv * gamma[c] + beta[c];
 }
-
 
 /* ---- the FiLM-Mamba layer -------------------------------------------------------------------- */
 
@@ -457,6 +469,56 @@ static void head_conv(int64_t B, int64_t L, int64_t H, int64_t K, int64_t H_out,
             memcpy(yb + t * H_out, bias, sizeof(float) * (size_t)H_out);
         }
         matmul_panels(L, K * H, H_out, windows, weight_p, yb);
+    }
+}
+
+/* ---- the denoiser's tail: head and DDIM step ---------------------------------------------------- */
+
+/* the weights of FastDPBackbone.head_out, in the DenoiserHead op's layouts */
+typedef struct HeadWeights {
+    const float *norm_w, *norm_b, *conv_p, *conv_b, *head_w, *head_b; /* conv_p: panels */
+    float eps;
+    int64_t kernel, conv_out, actions;
+} HeadWeights;
+
+/* scratch of denoiser_head: zeros (H), normed (L H), windows (L K H), conv (L H_c) */
+static size_t head_scratch_floats(int64_t L, int64_t H, const HeadWeights *w) {
+    return (size_t)(H + L * H + L * w->kernel * H + L * w->conv_out);
+}
+
+/* FastDPBackbone.head_out: x (B, L, H) -> y (B, L, A) = head(mish(head_conv(LayerNorm(x)))) */
+static void denoiser_head(int64_t B, int64_t L, int64_t H, const float *x, const HeadWeights *w,
+                          float *y, float *scratch) {
+    const int64_t Hc = w->conv_out, A = w->actions;
+    float *zeros = scratch, *normed = zeros + H, *windows = normed + L * H;
+    float *conv = windows + L * w->kernel * H;
+    memset(zeros, 0, sizeof(float) * (size_t)H);
+    for (int64_t b = 0; b < B; ++b) {
+        for (int64_t t = 0; t < L; ++t)
+            bias_layer_norm(H, x + (b * L + t) * H, zeros, w->norm_w, w->norm_b, w->eps,
+                            normed + t * H);
+        head_conv(1, L, H, w->kernel, Hc, normed, w->conv_p, w->conv_b, conv, windows);
+        for (int64_t i = 0; i < L * Hc; ++i) conv[i] = mish_f(conv[i]);
+        float *yb = y + b * L * A;
+        for (int64_t t = 0; t < L; ++t) memcpy(yb + t * A, w->head_b, sizeof(float) * (size_t)A);
+        matmul_edge(L, A, Hc, conv, Hc, w->head_w, A, yb, A); /* (H_c, A): a few actions */
+    }
+}
+
+/* DDIMScheduler.step (eta = 0) of n values: c = (sqrt(abar_t), sqrt(1 - abar_t), sqrt(abar_prev),
+   sqrt(1 - abar_prev), clip range (inf: no clip), prediction (0 sample, 1 epsilon)), the op
+   checks a_t, b_t > 0 and the rest. As torch: x0 and eps from the model output, x0 clipped (NaN
+   stays NaN), eps from the unclipped x0. */
+static void ddim_step(int64_t n, const float *model_output, const float *sample, const float *c,
+                      float *out) {
+    const float a_t = c[0], b_t = c[1], a_prev = c[2], b_prev = c[3], clip = c[4];
+    const int epsilon = c[5] != 0.0f;
+    for (int64_t i = 0; i < n; ++i) {
+        const float m = model_output[i], s = sample[i];
+        float x0 = epsilon ? (s - b_t * m) / a_t : m;
+        const float eps = epsilon ? m : (s - a_t * m) / b_t;
+        x0 = x0 < -clip ? -clip : (x0 > clip ? clip : x0);
+        out[i] = a_prev * x0 + b_prev * eps;
     }
 }
 
