@@ -138,9 +138,20 @@ static OrtApiTable ort;
 
 struct FastdpOp;
 
+/* the inputs of one call (rank -1: not known, at kernel creation for a non-constant input) */
+typedef struct Inputs {
+    const float *data[MAX_INPUTS];
+    int64_t dims[MAX_INPUTS][MAX_DIMS];
+    int rank[MAX_INPUTS];
+} Inputs;
+
 typedef struct Kernel {
     const struct FastdpOp *op;
     char node[128]; /* the node's name, for error messages */
+    /* the dims of the inputs that are constants (the weights; rank -1 for the others), as
+       checked at session creation: a constant's shape cannot change, so each call reads only
+       its data pointer (4 C API calls and an allocation fewer per weight) */
+    Inputs constants;
 } Kernel;
 
 /* an op: the OrtCustomOp onnxruntime sees, then what its callbacks look up */
@@ -153,12 +164,6 @@ typedef struct FastdpOp {
     int (*check)(const int64_t dims[][MAX_DIMS], const int *rank, char *why, size_t size);
 } FastdpOp;
 
-/* the inputs of one call (rank -1: not known, at kernel creation for a non-constant input) */
-typedef struct Inputs {
-    const float *data[MAX_INPUTS];
-    int64_t dims[MAX_INPUTS][MAX_DIMS];
-    int rank[MAX_INPUTS];
-} Inputs;
 
 static OrtStatus *fail(int code, const char *op, const char *node, const char *why) {
     char message[512];
@@ -452,7 +457,12 @@ static OrtStatus *read_inputs(const Kernel *kernel, void *context, Inputs *in) {
         void *ptr = NULL;
         status = ((GetInputFn)ort[API_KERNEL_CONTEXT_GET_INPUT])(context, i, &value);
         if (!status && !value) return fail(ORT_INVALID_ARGUMENT, op->name, kernel->node, "an input is missing");
-        if (!status) status = tensor_dims(value, in->dims[i], &in->rank[i]);
+        if (!status && kernel->constants.rank[i] >= 0) {
+            memcpy(in->dims[i], kernel->constants.dims[i], sizeof in->dims[i]);
+            in->rank[i] = kernel->constants.rank[i];
+        } else if (!status) {
+            status = tensor_dims(value, in->dims[i], &in->rank[i]);
+        }
         if (!status) status = ((MutableDataFn)ort[API_GET_TENSOR_MUTABLE_DATA])((void *)value, &ptr);
         if (status) return status;
         in->data[i] = (const float *)ptr;
@@ -696,15 +706,15 @@ static OrtStatus *create_kernel(const OrtCustomOp *base, const void *api, const 
         snprintf(why, sizeof why, "%zu inputs, expected %zu", count, op->n_inputs);
         status = fail(ORT_INVALID_ARGUMENT, op->name, kernel->node, why);
     }
-    Inputs in;
+    Inputs *in = &kernel->constants;
+    for (size_t i = 0; i < MAX_INPUTS; ++i) in->rank[i] = -1;
     for (size_t i = 0; !status && i < count; ++i) {
         int constant = 0;
         const void *value = NULL;
-        in.rank[i] = -1;
         status = ((ConstantInputFn)ort[API_KERNEL_INFO_GET_CONSTANT_INPUT])(info, i, &constant, &value);
-        if (!status && constant && value) status = tensor_dims(value, in.dims[i], &in.rank[i]);
+        if (!status && constant && value) status = tensor_dims(value, in->dims[i], &in->rank[i]);
     }
-    if (!status) status = check_inputs(kernel, &in);
+    if (!status) status = check_inputs(kernel, in);
     if (status) {
         free(kernel);
         return status;
