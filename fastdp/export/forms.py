@@ -184,17 +184,19 @@ class ExportFastDPBackbone(FastDPBackbone):
         self.register_buffer("head_shift", shift)
         self.register_buffer("head_weight", weight)
         self.horizon, self.head_window = horizon, weight.shape[0]  # ints: constant reshapes
+        self.hidden = hidden
         for i, layer in enumerate(self.layers):  # A = -exp(A_log) (d_inner, N) as a constant
             self.register_buffer(f"A_{i}", -torch.exp(layer.mixer.A_log.detach()))
 
     def prepare(self, timesteps: list[int], global_cond: torch.Tensor) -> dict:
         if list(timesteps) != self.timesteps:
             raise ValueError(f"this export form is for timesteps {self.timesteps}, not {timesteps}")
-        batch, hidden = global_cond.shape[0], self.film_const.shape[-1]
+        # constant sizes, the batch as -1: onnxruntime gets constant Reshape targets (no Shape,
+        # Gather, Unsqueeze and Concat nodes computing them from the batch size)
+        n_layers, steps, hidden = len(self.layers), len(self.timesteps), self.hidden
         film = F.linear(self.act(global_cond), self.film_weight)  # (B, n_layers * 2H)
-        film = film.reshape(batch, 1, -1, hidden) + self.film_const  # (B, S, n_layers * 2, H)
-        film = film.reshape(batch, -1, hidden).split(1, dim=1)  # S n_layers 2 x (B, 1, H)
-        n_layers = len(self.layers)
+        film = film.reshape(-1, 1, 2 * n_layers, hidden) + self.film_const  # (B, S, 2 n_layers, H)
+        film = film.reshape(-1, steps * 2 * n_layers, hidden).split(1, dim=1)  # each (B, 1, H)
         pairs = list(zip(film[::2], film[1::2], strict=True))  # (1 + scale, bias) per (step, layer)
         films = [pairs[s * n_layers : (s + 1) * n_layers] for s in range(len(timesteps))]
         return {"films": films, "A": [getattr(self, f"A_{i}") for i in range(n_layers)]}
