@@ -168,6 +168,9 @@ def run_case(case: Case, args, workdir: Path, rates: dict[str, float]) -> dict:
         if row[key] is not None:
             row[f"{key}_vs_eager"] = row[key]["p50"] / row["eager"]["p50"]
             row[f"{key}_vs_floor"] = row[key]["p50"] / row["floor_ms_large"]
+            # the fastest chunk against the floor (itself a best time): steadier than the p50 on
+            # a VM whose other jobs take the core for part of the run
+            row[f"{key}_min_vs_floor"] = row[key]["min"] / row["floor_ms_large"]
     return row
 
 
@@ -243,7 +246,10 @@ def render_step(step: dict, rows: list[dict]) -> str:
         lines.append(
             f"\nissue 15 target, fused warm chunk within 1.5x of the floor: {ratio:.2f}x "
             f"({warm['ort_fused']['p50']:.2f} ms vs {warm['floor_ms_large']:.2f} ms): {verdict}; "
-            f"stock {warm['ort_vs_floor']:.2f}x"
+            f"stock {warm['ort_vs_floor']:.2f}x; fastest chunks: fused "
+            f"{warm['ort_fused_min_vs_floor']:.2f}x ({warm['ort_fused']['min']:.2f} ms), stock "
+            f"{warm['ort_min_vs_floor']:.2f}x; fused / stock p50 "
+            f"{warm['ort_fused']['p50'] / warm['ort']['p50']:.3f}"
         )
     return "\n".join(lines) + "\n"
 

@@ -4,6 +4,7 @@ actions are refused, a machine without a C compiler runs the stock-op twin."""
 
 from __future__ import annotations
 
+import platform
 import shutil
 import subprocess
 import sys
@@ -199,6 +200,33 @@ def test_non_finite_inputs_and_actions_are_refused(fused, tmp_path):
     nan_policy = OnnxPolicy(tmp_path / "nan.onnx", cache_dir=None, warmup=False)
     with pytest.raises(FastDPError, match="non-finite actions"):
         nan_policy(_obs(inputs), None, inputs["noise"])
+
+
+@pytest.mark.skipif(
+    platform.machine() != "x86_64" or shutil.which("cc") is None, reason="an x86-64 compiler"
+)
+def test_a_build_without_avx2_gives_the_same_actions(fused, tmp_path):
+    """The kernels' vector forms (AVX2 + FMA intrinsics, the matmul's register hint) have plain
+    fallbacks: the library built for baseline x86-64 (SSE2) runs the fused graphs to the same
+    actions as the native build's."""
+    import onnxruntime as ort
+
+    from fastdp.deploy.ops import CFLAGS, SOURCE
+
+    flags = [f for f in CFLAGS if not f.startswith(("-march=", "-mprefer-vector-width"))]
+    library = tmp_path / "libfastdp_ops_sse2.so"
+    subprocess.run(
+        ["cc", *flags, "-march=x86-64", str(SOURCE), "-o", str(library)],
+        check=True, capture_output=True,
+    )  # fmt: skip
+    path, inputs, cold, warm = fused
+    options = ort.SessionOptions()
+    options.register_custom_ops_library(str(library))
+    feeds = {k: inputs[k] for k in ("point_cloud", "agent_pos", "noise")}
+    for graph, expected, extra in [(path, cold, {}), (warm_graph_path(path), warm, inputs)]:
+        session = ort.InferenceSession(str(graph), options, providers=["CPUExecutionProvider"])
+        got = session.run(None, {**feeds, **({"prior": extra["prior"]} if extra else {})})[0]
+        np.testing.assert_allclose(got, expected, atol=1e-5, rtol=0)
 
 
 def test_no_compiler_runs_the_stock_twin_with_one_warning(fused, tmp_path, monkeypatch):
