@@ -116,15 +116,35 @@ def macs_per_chunk(policy: FastDPPolicy, inputs: dict, warm: bool) -> int:
     return counter.get_total_flops() // 2
 
 
-def run_case(case: Case, args, workdir: Path, rates: dict[str, float]) -> dict:
+def measure_rates(rates: dict[str, float] | None = None) -> dict[str, float]:
+    """The matmul rates (GFLOP/s), the best of this measurement and `rates`: the machine's speed,
+    which a 1 s measurement misses when another job holds the core for all of it."""
+    now = {"large": matmul_rate(1024, 1024, 1024), "batch1": matmul_rate(8, 128, 512)}
+    return {k: max(v, (rates or {}).get(k, 0.0)) for k, v in now.items()}
+
+
+def apply_floor(row: dict, rates: dict[str, float]) -> None:
+    """The floor (2 MACs / rate) of a case and each ONNX Runtime graph's ratios to it; the large
+    rate is the best of `rates` and the one measured in the case's rounds."""
+    rates = {**rates, "large": max(rates["large"], row.get("rate_large_in_rounds", 0.0))}
+    row["rates_gflops"] = rates
+    for rate_name, rate in rates.items():
+        row[f"floor_ms_{rate_name}"] = 2 * row["macs_M"] * 1e6 / (rate * 1e9) * 1e3
+    for key in ("ort", "ort_fused"):
+        if row.get(key) is not None:
+            row[f"{key}_vs_floor"] = row[key]["p50"] / row["floor_ms_large"]
+            # the fastest chunk against the floor (itself a best time): steadier than the p50 on
+            # a VM whose other jobs take the core for part of the run
+            row[f"{key}_min_vs_floor"] = row[key]["min"] / row["floor_ms_large"]
+
+
+def run_case(case: Case, args, workdir: Path) -> dict:
     policy = make_policy(case.config)
     inputs = example_inputs(policy, batch=1, seed=0, warm=True)
     obs_t = {k: inputs[k] for k in ("point_cloud", "agent_pos")}
     prior_t = inputs["prior"] if case.warm else None
     row: dict = {"case": case.name, "params_M": sum(p.numel() for p in policy.parameters()) / 1e6}
     row["macs_M"] = macs_per_chunk(policy, inputs, case.warm) / 1e6
-    for rate_name, rate in rates.items():
-        row[f"floor_ms_{rate_name}"] = 2 * row["macs_M"] * 1e6 / (rate * 1e9) * 1e3
 
     def eager():
         return policy.predict_action(obs_t, warm_start=prior_t, noise=inputs["noise"])
@@ -162,15 +182,16 @@ def run_case(case: Case, args, workdir: Path, rates: dict[str, float]) -> dict:
         row[f"{key}_nodes"], row[f"{key}_ort_nodes"] = graph.nodes, graph.optimized_nodes
         runtime = OnnxPolicy(path, threads=args.threads, cache_dir=workdir / "cache")
         fns[key], calls[key] = (lambda r=runtime: r(obs, prior, noise)), args.ort_calls
+    # the floor's 1024^3 matmul in the same alternating rounds: a busy spell that slows the
+    # chunks also slows some of its calls, and its fastest call is the machine's rate
+    a, b = torch.randn(1024, 1024), torch.randn(1024, 1024)
+    fns["matmul_large"], calls["matmul_large"] = (lambda: a @ b), 50
     row.update(time_interleaved(fns, calls))
+    row["rate_large_in_rounds"] = 2 * 1024**3 / (row.pop("matmul_large")["min"] / 1e3) / 1e9
     row.setdefault("ort_fused", None)
     for key in ("ort", "ort_fused"):
         if row[key] is not None:
             row[f"{key}_vs_eager"] = row[key]["p50"] / row["eager"]["p50"]
-            row[f"{key}_vs_floor"] = row[key]["p50"] / row["floor_ms_large"]
-            # the fastest chunk against the floor (itself a best time): steadier than the p50 on
-            # a VM whose other jobs take the core for part of the run
-            row[f"{key}_min_vs_floor"] = row[key]["min"] / row["floor_ms_large"]
     return row
 
 
@@ -295,9 +316,10 @@ def render(rows: list[dict], rates: dict[str, float], args) -> tuple[Table, str]
         table.add_row(*cells)
         lines.append("| " + " | ".join(cells) + " |")
     note = (
-        f"matmul rate, {args.threads} thread(s): large 1024^3 {rates['large']:.0f} GFLOP/s, "
-        f"batch-1-shaped (8x128 @ 128x512) {rates['batch1']:.0f} GFLOP/s; "
-        "floor = 2 MACs / rate."
+        f"matmul rate, {args.threads} thread(s): large 1024^3 "
+        f"{max(r['rates_gflops']['large'] for r in rows):.0f} GFLOP/s, "
+        f"batch-1-shaped (8x128 @ 128x512) {rates['batch1']:.0f} GFLOP/s; floor = 2 MACs / "
+        "rate (the best of 1 s before and after each case and 50 calls in its rounds)."
     )
     return table, "\n".join(lines) + f"\n\n{note}\n"
 
@@ -326,12 +348,15 @@ def main() -> None:
     if args.only:
         cases = [c for c in cases if any(o.lower() in c.name.lower() for o in args.only)]
     console = Console(width=220)
-    rates = {"large": matmul_rate(1024, 1024, 1024), "batch1": matmul_rate(8, 128, 512)}
+    rates = measure_rates()
     rows = []
     with tempfile.TemporaryDirectory() as tmp:
         for case in cases:
             console.print(f"[bold]{case.name}[/] ...")
-            rows.append(run_case(case, args, Path(tmp), rates))
+            rows.append(run_case(case, args, Path(tmp)))
+            rates = measure_rates(rates)  # before and after each case: the best
+        for row in rows:
+            apply_floor(row, rates)
         step = None
         if not args.no_step:
             console.print("[bold]deploy step[/] (depth -> cloud -> action) ...")
