@@ -20,10 +20,11 @@ from fastdp.envs.mpc import MPCConfig, MPCPlanner
 EXPERT_NAME = "AdroitMPCExpert"
 
 # Per-task defaults, each tuned on a few seeded episodes (docs/adroit.md,
-# benchmarks/adroit_expert.py); hammer needs the longer horizon and wider noise to find the lift.
+# benchmarks/adroit_expert.py): a 0.2 s horizon and wide noise (0.6) found the door's push, the
+# ball's lift and the hammer's swing that shorter, narrower searches missed; pen keeps its own.
 DEFAULT_CONFIGS: dict[str, MPCConfig] = {
-    "door": MPCConfig(samples=32, horizon=16, knots=3, noise_std=0.3, replan_every=2),
-    "relocate": MPCConfig(samples=24, horizon=12, knots=3, noise_std=0.3, replan_every=2),
+    "door": MPCConfig(samples=32, horizon=20, knots=3, noise_std=0.6, replan_every=2),
+    "relocate": MPCConfig(samples=32, horizon=20, knots=3, noise_std=0.6, replan_every=2),
     "hammer": MPCConfig(samples=32, horizon=20, knots=3, noise_std=0.6, replan_every=2),
     "pen": MPCConfig(samples=24, horizon=10, knots=3, noise_std=0.2, replan_every=1),
 }
