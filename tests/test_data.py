@@ -297,12 +297,17 @@ def test_truncated_chunk_and_missing_key_errors(tmp_path):
 # ----------------------------------------------------------------------------- dataset
 
 
-def test_dataset_items_and_batches_follow_the_window_definition(tmp_path):
+def three_episodes(tmp_path) -> tuple[ReplayBuffer, PointCloudDataset]:
+    """Episodes of 7, 5 and 6 steps whose values count the buffer's steps; T_o 2, T_p 3."""
     path = tmp_path / "demo.zarr"
     rb = ReplayBuffer.create(path)
     for length, start in ((7, 0), (5, 7), (6, 12)):
         rb.append_episode(make_episode(length, start))
-    ds = PointCloudDataset(path, n_obs_steps=2, horizon=3, val_ratio=0.0)
+    return rb, PointCloudDataset(path, n_obs_steps=2, horizon=3, val_ratio=0.0)
+
+
+def test_dataset_items_and_batches_follow_the_window_definition(tmp_path):
+    rb, ds = three_episodes(tmp_path)
     sampler = SequenceSampler(rb.episode_ends, 2, 3)
     assert len(ds) == 18
     batch = ds.get_batch(np.arange(18))
@@ -327,11 +332,7 @@ def test_dataset_items_and_batches_follow_the_window_definition(tmp_path):
 
 
 def test_shared_frame_batches_hold_each_frame_once_and_index_the_same_windows(tmp_path):
-    path = tmp_path / "demo.zarr"
-    rb = ReplayBuffer.create(path)
-    for length, start in ((7, 0), (5, 7), (6, 12)):
-        rb.append_episode(make_episode(length, start))
-    ds = PointCloudDataset(path, n_obs_steps=2, horizon=3, val_ratio=0.0)
+    _, ds = three_episodes(tmp_path)
     indices = np.array([3, 4, 5, 6, 7, 8, 12, 2])  # neighbours, an episode edge (7), a repeat
     plain, shared = ds.get_batch(indices), ds.get_batch(indices, share_frames=True)
     frames, frame_index = shared["obs"]["point_cloud"], shared["obs"]["frame_index"]
@@ -340,8 +341,7 @@ def test_shared_frame_batches_hold_each_frame_once_and_index_the_same_windows(tm
     # repeats), 12 uses 12, 12 and 2 uses 1, 2: 9 distinct frames for 16 window steps
     assert len(frames) == 9
     torch.testing.assert_close(frames[frame_index], plain["obs"]["point_cloud"])
-    for key in ("agent_pos",):
-        torch.testing.assert_close(shared["obs"][key], plain["obs"][key])
+    torch.testing.assert_close(shared["obs"]["agent_pos"], plain["obs"]["agent_pos"])
     for key in ("action", "prior_action", "prior_valid"):
         torch.testing.assert_close(shared[key], plain[key])
 

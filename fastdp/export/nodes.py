@@ -18,15 +18,20 @@ def _typed_like(out, like, sizes):
     return out
 
 
-class MambaInnerNode(torch.autograd.Function):
+class _StockNode(torch.autograd.Function):
+    """A node whose torch output is its first argument, `stock` (the export form's own result);
+    each subclass's `symbolic` writes its `ai.fastdp::<Op>` node from the other arguments."""
+
+    @staticmethod
+    def forward(ctx, stock, *inputs):
+        return stock
+
+
+class MambaInnerNode(_StockNode):
     """`MambaBlock.inner` as one `ai.fastdp::MambaInner` node when traced. In torch the output is
     `stock`, the stock block's own result, which the node does not read (so the traced stock ops
     are dead code and dropped). Node inputs: xz (B, L, 2D); conv_t (K, D), conv_b (D);
     x_proj (R + 2N, D); dt_proj_t (R, D), dt_bias (D); A2 = A^T log2(e) (N, D); D (D)."""
-
-    @staticmethod
-    def forward(ctx, stock, xz, conv_t, conv_b, x_proj, dt_proj_t, dt_bias, A2, D):
-        return stock
 
     @staticmethod
     def symbolic(g, stock, xz, conv_t, conv_b, x_proj, dt_proj_t, dt_bias, A2, D):
@@ -35,16 +40,12 @@ class MambaInnerNode(torch.autograd.Function):
         return _typed_like(out, xz, [*sizes[:-1], D.type().varyingSizes()[0]])
 
 
-class FiLMMambaLayerNode(torch.autograd.Function):
+class FiLMMambaLayerNode(_StockNode):
     """`FiLMMambaLayer.forward` as one `ai.fastdp::FiLMMambaLayer` node when traced; in torch the
     output is `stock`, the layer's own result (dead code in the graph, as for MambaInnerNode).
     Node inputs: x (B, L, H); scale = 1 + FiLM scale, shift (B, 1, H); the LayerNorm's weight,
     bias (H) and eps (1); in_proj_p; MambaInner's inputs conv_t ... D, but x_proj_p; out_proj_p
     (in_proj_p, x_proj_p, out_proj_p: the projections' (in, out) weights as `column_panels`)."""
-
-    @staticmethod
-    def forward(ctx, stock, *inputs):
-        return stock
 
     @staticmethod
     def symbolic(g, stock, x, *weights):
@@ -82,29 +83,21 @@ class PointNormMaxReluNode(torch.autograd.Function):
         return _typed_like(out, x, [sizes[0], sizes[2]])
 
 
-class MishNode(torch.autograd.Function):
+class MishNode(_StockNode):
     """mish as one `ai.fastdp::Mish` node when traced (instead of Clip, Exp and 5 arithmetic
     nodes); `stock` in torch."""
-
-    @staticmethod
-    def forward(ctx, stock, x):
-        return stock
 
     @staticmethod
     def symbolic(g, stock, x):
         return _typed_like(g.op(f"{DOMAIN}::Mish", x), x, x.type().varyingSizes())
 
 
-class DenoiserHeadNode(torch.autograd.Function):
+class DenoiserHeadNode(_StockNode):
     """`FastDPBackbone.head_out` (norm_f, head conv, mish, linear head) as one
     `ai.fastdp::DenoiserHead` node when traced; `stock` (the export form's result) in torch. Node
     inputs: x (B, L, H); norm_f's weight, bias (H) and eps (1); conv_p, the head conv's (K H,
     H_c) window weight as `column_panels`, its bias; head_w, the head's (H_c, A) weight, its
     bias."""
-
-    @staticmethod
-    def forward(ctx, stock, *inputs):
-        return stock
 
     @staticmethod
     def symbolic(g, stock, x, *weights):
@@ -113,15 +106,11 @@ class DenoiserHeadNode(torch.autograd.Function):
         return _typed_like(out, x, [*x.type().varyingSizes()[:-1], actions])
 
 
-class DDIMStepNode(torch.autograd.Function):
+class DDIMStepNode(_StockNode):
     """`DDIMScheduler.step` as one `ai.fastdp::DDIMStep` node when traced; `stock` in torch. Node
     inputs: model_output, sample (B, T, A); coefficients (6): sqrt(abar_t), sqrt(1 - abar_t),
     sqrt(abar_prev), sqrt(1 - abar_prev), the clip range (inf: none), prediction (0 sample,
     1 epsilon)."""
-
-    @staticmethod
-    def forward(ctx, stock, model_output, sample, coefficients):
-        return stock
 
     @staticmethod
     def symbolic(g, stock, model_output, sample, coefficients):

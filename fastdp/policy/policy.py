@@ -60,8 +60,9 @@ def _observation(obs: dict, config: PolicyConfig) -> tuple:
     point_cloud, agent_pos = obs["point_cloud"], obs["agent_pos"]
     frame_index = obs.get("frame_index")
     t_o, min_channels = config.n_obs_steps, 6 if config.use_rgb else 3
-    cloud_ok = point_cloud.ndim == 4 and point_cloud.shape[1] >= t_o
-    if frame_index is not None:
+    if frame_index is None:
+        cloud_ok = point_cloud.ndim == 4 and point_cloud.shape[1] >= t_o
+    else:  # distinct frames (U, N, C), one index per window step; no history to cut
         cloud_ok = point_cloud.ndim == 3 and tuple(frame_index.shape) == tuple(agent_pos.shape[:2])
         cloud_ok = cloud_ok and agent_pos.shape[1] == t_o
     if (
@@ -77,9 +78,9 @@ def _observation(obs: dict, config: PolicyConfig) -> tuple:
             f"{tuple(agent_pos.shape)}"
             + ("" if frame_index is None else f" with frame_index {tuple(frame_index.shape)}")
         )
-    if frame_index is not None:
-        return point_cloud, agent_pos, frame_index
-    return point_cloud[:, -t_o:], agent_pos[:, -t_o:], None
+    if frame_index is None:
+        point_cloud, agent_pos = point_cloud[:, -t_o:], agent_pos[:, -t_o:]
+    return point_cloud, agent_pos, frame_index
 
 
 class FastDPPolicy(nn.Module):

@@ -348,6 +348,26 @@ static int layer_check(const int64_t dims[][MAX_DIMS], const int *rank, char *wh
 static const char *const head_conv_names[] = {"x", "weight_p", "bias"};
 static const int head_conv_ranks[] = {3, 3, 1};
 
+/* The head conv's (K H, H_c) window weight as column panels (HeadConv's weight_p, DenoiserHead's
+   conv_p): panels of at most PANEL columns, as many as H_c needs, K H rows with K odd. */
+static int conv_window_fits(const Agreed *width, const Agreed *panels, const Agreed *outputs,
+                            const Agreed *rows, const Agreed *H, const char *input, char *why,
+                            size_t size) {
+    if (width->value > PANEL) {
+        snprintf(why, size, "input %s must be panels of %d columns, got %lld", input, PANEL,
+                 (long long)width->value);
+        return 0;
+    }
+    if (!panels_fit(panels->value, outputs->value, input, why, size)) return 0;
+    if (rows->value >= 0 && H->value >= 0 &&
+        (rows->value % H->value || (rows->value / H->value) % 2 == 0)) {
+        snprintf(why, size, "input %s has %lld rows: not an odd kernel size times H = %lld", input,
+                 (long long)rows->value, (long long)H->value);
+        return 0;
+    }
+    return 1;
+}
+
 static int head_conv_check(const int64_t dims[][MAX_DIMS], const int *rank, char *why,
                            size_t size) {
     Agreed H = {-1, ""}, out = {-1, ""}, panels = {-1, ""}, width = {-1, ""}, rows = {-1, ""};
@@ -356,19 +376,7 @@ static int head_conv_check(const int64_t dims[][MAX_DIMS], const int *rank, char
     ok = ok && agree(&rows, DIM(1, 1), 1, "K H (window rows)", "weight_p", why, size);
     ok = ok && agree(&width, DIM(1, 2), PANEL, "the panel width", "weight_p", why, size);
     ok = ok && agree(&out, DIM(2, 0), 1, "the output channels", "bias", why, size);
-    if (ok && width.value > PANEL) {
-        snprintf(why, size, "input weight_p must be panels of %d columns, got %lld", PANEL,
-                 (long long)width.value);
-        ok = 0;
-    }
-    ok = ok && panels_fit(panels.value, out.value, "weight_p", why, size);
-    if (ok && rows.value >= 0 && H.value >= 0 &&
-        (rows.value % H.value || (rows.value / H.value) % 2 == 0)) {
-        snprintf(why, size, "input weight_p has %lld rows: not an odd kernel size times H = %lld",
-                 (long long)rows.value, (long long)H.value);
-        ok = 0;
-    }
-    return ok;
+    return ok && conv_window_fits(&width, &panels, &out, &rows, &H, "weight_p", why, size);
 }
 
 /* Mish: any shape, elementwise */
@@ -398,18 +406,7 @@ static int head_check(const int64_t dims[][MAX_DIMS], const int *rank, char *why
     ok = ok && agree(&Hc, DIM(6, 0), 1, "the conv's output channels", "head_w", why, size);
     ok = ok && agree(&A, DIM(6, 1), 1, "the action size", "head_w", why, size);
     ok = ok && agree(&A, DIM(7, 0), 1, "the action size", "head_b", why, size);
-    if (ok && width.value > PANEL) {
-        snprintf(why, size, "input conv_p must be panels of %d columns, got %lld", PANEL,
-                 (long long)width.value);
-        ok = 0;
-    }
-    ok = ok && panels_fit(conv_panels.value, Hc.value, "conv_p", why, size);
-    if (ok && rows.value >= 0 && H.value >= 0 &&
-        (rows.value % H.value || (rows.value / H.value) % 2 == 0)) {
-        snprintf(why, size, "input conv_p has %lld rows: not an odd kernel size times H = %lld",
-                 (long long)rows.value, (long long)H.value);
-        ok = 0;
-    }
+    ok = ok && conv_window_fits(&width, &conv_panels, &Hc, &rows, &H, "conv_p", why, size);
     if (ok && DIM(3, 0) >= 0 && DIM(3, 0) != 1) {
         snprintf(why, size, "input eps must hold 1 value, got %lld", (long long)DIM(3, 0));
         ok = 0;
