@@ -188,6 +188,13 @@ def test_presets_load_and_say_what_the_issue_asks():
     assert "warm-history-5~0.3" in adroit.settings and adroit.data.max_attempts == 40
 
 
+def test_bench_help_names_every_shipped_preset(monkeypatch, capsys):
+    monkeypatch.setenv("COLUMNS", "200")
+    code, out, _ = run_cli(monkeypatch, capsys, "bench", "--help")
+    assert code == 0
+    assert all(name in out for name in preset_names())
+
+
 def test_expert_config_reaches_collect_and_is_checked_per_task():
     text = 'tasks = ["adroit/door"]\n[data]\nexpert_config = { samples = 8, horizon = 6 }\n'
     spec = spec_from_dict(tomllib.loads(text))
