@@ -178,6 +178,9 @@ def test_presets_load_and_say_what_the_issue_asks():
     assert spec.seeds_of(fastdp) == (0, 1) and spec.seeds_of(unet) == (0,)
     assert unet.policy_fields()["unet_down_dims"] == [184, 368, 736]
     assert spec.eval.episodes_for("cold-10") == 100 and spec.eval.episodes_for("cold-3") == 50
+    # both priors of the paper's start at 5 and 3 steps, each paired with its cold-N
+    for prior in ("history", "plan"):
+        assert {f"warm-{prior}-5", f"warm-{prior}-3"} <= set(spec.settings)
     assert spec.train_config(fastdp, 1).max_minutes == spec.train_config(unet, 0).max_minutes
     horizons = [v.policy["horizon"] for v in load_spec(preset="paper-horizon").variants]
     assert horizons == [8, 16, 32]
