@@ -308,6 +308,30 @@ def test_cli_trains_a_dp3_layout_zarr_and_config_file_reproduces(tmp_path, tiny_
     assert all(torch.equal(a[k], b[k]) for k in a)
 
 
+def test_max_train_episodes_trains_on_a_seeded_subset_and_records_it(
+    dataset, tmp_path, tiny_config_file
+):
+    def run_with(name, *extra):
+        result = cli("train", dataset, "--out", tmp_path / name, "--config", tiny_config_file,
+                     "--epochs", 1, "--no-progress", *extra)  # fmt: skip
+        assert result.exit_code == 0, result.output
+        saved = json.loads((tmp_path / name / "config.json").read_text())
+        summary = json.loads((tmp_path / name / "summary.json").read_text())
+        return saved, summary
+
+    saved, summary = run_with("all")
+    assert saved["train"]["max_train_episodes"] is None and saved["train_episodes"] == [0, 1, 2]
+    assert summary["steps"] == STEPS_PER_EPOCH
+    saved, summary = run_with("two", "--max-train-episodes", 2)
+    assert saved["train"]["max_train_episodes"] == 2
+    assert len(saved["train_episodes"]) == 2 and set(saved["train_episodes"]) <= {0, 1, 2}
+    assert summary["steps"] == math.ceil(2 * 20 / 8)  # 2 of the 3 episodes of 20 steps, batch 8
+    again, _ = run_with("two-again", "--max-train-episodes", 2)
+    assert again["train_episodes"] == saved["train_episodes"]  # the choice is seeded
+    with pytest.raises(FastDPError, match="max_train_episodes must be at least 1"):
+        tiny_config(max_train_episodes=0)
+
+
 def test_cli_bad_input_is_one_line_and_exit_2(dataset, tmp_path, tiny_config_file, capsys,
                                               monkeypatch):  # fmt: skip
     def check(args, message):

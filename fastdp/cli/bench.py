@@ -17,7 +17,8 @@ LOCAL_RAY = "local"
 def bench_command(
     spec: Path = typer.Argument(None, help="Bench spec (TOML); or give --preset."),
     preset: str = typer.Option(
-        None, help="A shipped spec: smoke, paper-metaworld, paper-horizon or paper-adroit."
+        None,
+        help="A shipped spec: smoke, paper-metaworld, paper-horizon, paper-adroit or cpu-demos.",
     ),
     out: Path = typer.Option(None, "--out", "-o", help="Bench directory (data, runs, results)."),
     set_: list[str] = typer.Option(

@@ -125,6 +125,11 @@ def train_command(
     val_ratio: float = typer.Option(
         None, help="Share of episodes held out for a validation loss. (default: 0)"
     ),
+    max_train_episodes: int = typer.Option(
+        None,
+        help="Train on this many of the dataset's episodes, a seeded choice (DP3's "
+        "max_train_episodes). (default: all)",
+    ),
     warmup: bool = typer.Option(
         None,
         "--warmup/--no-warmup",
@@ -186,6 +191,7 @@ def train_command(
             "budget_minutes": budget_minutes,
             "threads": threads,
             "val_ratio": val_ratio,
+            "max_train_episodes": max_train_episodes,
             "logger": logger,
         },
     )

@@ -12,6 +12,7 @@ from fastdp.training.loggers import LOGGERS
 # TrainConfig fields a resumed run must keep (they define the optimisation it continues).
 RESUME_LOCKED = ("batch_size", "lr", "betas", "weight_decay", "lr_warmup_steps", "ema_power")
 RESUME_LOCKED += ("ema_max_decay", "seed", "val_ratio", "consecutive_windows")
+RESUME_LOCKED += ("max_train_episodes",)
 
 
 @dataclass(frozen=True)
@@ -31,6 +32,9 @@ class TrainConfig:
     # (fastdp.training.loop.epoch_shard); 1: every window drawn on its own, as DP3 does
     consecutive_windows: int = 1
     val_ratio: float = 0.0  # share of episodes held out for the validation loss
+    # train on this many of the dataset's training episodes (a seeded choice; DP3's
+    # max_train_episodes); None: all of them
+    max_train_episodes: int | None = None
     checkpoint_every: int = 50  # epochs; `latest` follows, `final` is written at the end
     eval_every: int = 0  # epochs between rollouts of the EMA policy (0: no evaluation)
     eval_episodes: int = 20
@@ -52,6 +56,10 @@ class TrainConfig:
             raise FastDPError("eval_every and lr_warmup_steps must be >= 0 and lr > 0")
         if self.logger not in LOGGERS:
             raise FastDPError(f"logger must be one of {', '.join(LOGGERS)}, not {self.logger!r}")
+        if self.max_train_episodes is not None and int(self.max_train_episodes) < 1:
+            raise FastDPError(
+                f"max_train_episodes must be at least 1, got {self.max_train_episodes}"
+            )
         for name in ("max_minutes", "budget_minutes"):
             value = getattr(self, name)
             if value is not None and value <= 0:

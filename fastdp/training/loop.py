@@ -133,6 +133,7 @@ def train(
         task, env_kwargs = setup.eval_setup(config, train_set, policy_config)
         origin = {"task": task, "dataset": str(dataset.resolve())}
         origin["camera"] = train_set.attrs.get("camera")  # eval renders as the data was
+        origin["train_episodes"] = [int(i) for i in train_set.train_episodes]
         logger = loggers.make_logger(config.logger if ranks.is_main else "none", run.path)
         ddp.barrier(ranks.world)  # every rank has checked before rank 0 changes anything
         if ranks.is_main:
@@ -205,6 +206,7 @@ def _run_config(policy_config: PolicyConfig, config: TrainConfig, origin: dict) 
         "dataset": origin["dataset"],
         "fastdp_version": fastdp.__version__,
         "camera": origin["camera"],
+        "train_episodes": origin["train_episodes"],  # dataset episode indices trained on
     }
 
 

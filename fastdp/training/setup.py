@@ -126,6 +126,7 @@ def open_dataset(path: Path, fields: dict, config: TrainConfig):
         horizon=fields.get("horizon", defaults.horizon),
         val_ratio=config.val_ratio,
         seed=config.seed,
+        max_train_episodes=config.max_train_episodes,
         num_points=fields.get("num_points"),  # fewer than stored: farthest point subsampling
         use_rgb=bool(fields.get("use_rgb", False)),
     )
