@@ -15,7 +15,7 @@ from helpers import run_cli
 from fastdp.bench import stats
 from fastdp.bench.cells import top5_cell
 from fastdp.bench.runner import plan, run_bench
-from fastdp.bench.settings import parse_setting, training_setting
+from fastdp.bench.settings import DEFAULT_START, parse_setting, training_setting
 from fastdp.bench.spec import load_spec, preset_names, spec_from_dict
 from fastdp.errors import FastDPError
 from fastdp.rollout.stats import mcnemar_exact
@@ -130,6 +130,37 @@ def test_fewest_steps_within_cold10_ci():
     assert stats.fewest_steps_within_ci(cells) == {"cold": 5, "history": 3}
 
 
+def test_tables_put_the_default_start_beside_the_papers_warm_up():
+    from fastdp.bench.tables import render_tables
+
+    def cell(setting, protocol, outcomes):
+        parsed = parse_setting(setting)
+        return {"task": "metaworld/disassemble", "variant": "fastdp", "backbone": "mamba",
+                "horizon": 8, "seed": 0, "run": "r", "setting": setting, "protocol": protocol,
+                "warm": parsed.warm, "steps": parsed.steps, "prior": parsed.prior,
+                "start": parsed.start, "outcomes": outcomes, "episodes": len(outcomes),
+                "successes": sum(outcomes), "success_rate": sum(outcomes) / len(outcomes),
+                "ci95": [0.0, 1.0], "latency_p50_ms": 5.0}  # fmt: skip
+
+    cells = [
+        cell(DEFAULT_START, "top5", [1, 1, 1, 0]),  # top5 is the training setting's
+        cell(DEFAULT_START, "final", [1] * 8 + [0, 0]),
+        cell("cold-5", "final", [1] * 4 + [0] * 6),
+        cell("warm-history-5", "final", [1] * 5 + [0] * 5),
+        cell("cold-10", "final", [1] * 6 + [0] * 4),
+    ]
+    tables = render_tables(cells)
+    table4 = tables.split("## Table 4")[1].split("## Table 5")[0]
+    default_row = next(line for line in table4.splitlines() if f"| {DEFAULT_START} |" in line)
+    # the paper's FastDP w/ warm-up (85 ± 9), our top5 (75) and final (80) of the default start
+    assert "| 85 ± 9 | 75 ± 0 (n=1) | 80 ± 0 (n=1) | 10 |" in default_row
+    table5 = tables.split("## Table 5")[1].split("## Table 6")[0]
+    row5 = next(line for line in table5.splitlines() if "| fastdp | 5 |" in line)
+    # warm-history-5 50 vs cold-5 40 (+10%), the default 80 vs cold-5 40 (+40%)
+    assert "| 50 ± 0 (n=1) | 40 ± 0 (n=1) | +10% |" in row5
+    assert "| 80 ± 0 (n=1) | +40% |" in row5
+
+
 def test_setting_grammar_and_training_setting():
     warm = parse_setting("warm-plan-3@0.4")
     assert (warm.warm, warm.steps, warm.prior, warm.start, warm.control) == (
@@ -162,7 +193,7 @@ def test_setting_grammar_rejects():
     assert training_setting({"warmup": True, "warmup_steps": 5}) == "warm-history-5"
     from fastdp.policy.config import PolicyConfig
 
-    assert training_setting(PolicyConfig().to_dict()) == "warm-history-5~0.3"
+    assert training_setting(PolicyConfig().to_dict()) == DEFAULT_START == "warm-history-5~0.3"
     assert training_setting({"warmup": False, "num_inference_steps": 10}) == "cold-10"
 
 

@@ -61,6 +61,6 @@ def table4_column(backbone: str, setting: str) -> str | None:
         return "dp3"
     if backbone == "mamba" and setting == "cold-10":
         return "fastdp"
-    if backbone == "mamba" and setting == "warm-history-5":
+    if backbone == "mamba" and setting in ("warm-history-5", "warm-history-5~0.3"):
         return "fastdp-warmup"
     return None

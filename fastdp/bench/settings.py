@@ -25,6 +25,8 @@ from fastdp.errors import FastDPError
 
 SETTING = re.compile(r"^(?:cold-(\d+)|warm-(history|plan|random)-(\d+)(?:([@~])([0-9.]+))?)$")
 SETTING_HELP = "cold-N or warm-history|plan|random-N[@fraction|~fraction]"
+# how a default PolicyConfig starts its warm chunks: training_setting(PolicyConfig().to_dict())
+DEFAULT_START = "warm-history-5~0.3"
 
 
 @dataclasses.dataclass(frozen=True)

@@ -6,6 +6,7 @@ from __future__ import annotations
 from collections.abc import Iterable
 
 from fastdp.bench import paper
+from fastdp.bench.settings import DEFAULT_START
 from fastdp.bench.stats import fewest_steps_within_ci, mean_std, paired, pooled_pair
 
 
@@ -77,13 +78,21 @@ def _runs(cells) -> list[str]:
     return lines
 
 
+# Table 4's rows of ours: no warm-up, the paper's warm start, and fastdp's default start (what
+# the evaluations during training, and so top5, use for a default config)
+TABLE4_SETTINGS = ("cold-10", "warm-history-5", DEFAULT_START)
+
+
 def _table4(cells) -> list[str]:
     lines = ["", "## Table 4 shape: success (%), T_p = 8", "",
+             f"The paper's warm-up column stands beside both warm-history-5 (the paper's start) "
+             f"and {DEFAULT_START} (fastdp's default: the same prior as a forward-process sample "
+             "at 30% of the schedule).", "",
              "| task | variant | setting | paper | ours top5 | ours final | episodes | p50 ms |",
              "|---|---|---|---|---|---|---|---|"]  # fmt: skip
     for task, variant in _groups(cells):
         rows = _select(cells, task=task, variant=variant, horizon=8)
-        for setting in ("cold-10", "warm-history-5"):
+        for setting in TABLE4_SETTINGS:
             chosen = _select(rows, setting=setting)
             if not chosen:
                 continue
@@ -101,18 +110,22 @@ def _table4(cells) -> list[str]:
 def _table5(cells) -> list[str]:
     lines = ["", "## Table 5 shape: success (%) by DDIM steps, warm-up (history prior) vs cold",
              "", "| task | variant | steps | paper w/ warm-up | ours warm-history-N | ours cold-N |"
-             " Δ warm − cold | McNemar p |", "|---|---|---|---|---|---|---|---|"]  # fmt: skip
+             " Δ warm − cold | McNemar p | ours warm-history-N~0.3 (default) | Δ default − cold |"
+             " McNemar p |", "|---|---|---|---|---|---|---|---|---|---|---|"]  # fmt: skip
     for task, variant in _groups(cells):
         rows = _select(cells, task=task, variant=variant, protocol="final", backbone="mamba")
         for steps in (3, 5, 10):
             warm = _select(rows, setting=f"warm-history-{steps}")
+            default = _select(rows, setting=f"warm-history-{steps}~0.3")
             cold = _select(rows, setting=f"cold-{steps}")
-            if not warm and not cold:
+            if not warm and not cold and not default:
                 continue
             delta, p = _p(pooled_pair(warm, cold))
+            delta_default, p_default = _p(pooled_pair(default, cold))
             value = paper.TABLE5.get(task, {}).get(steps)
             lines.append(f"| {task} | {variant} | {steps} | {_paper(value)} | {_pct(warm)} | "
-                         f"{_pct(cold)} | {delta} | {p} |")  # fmt: skip
+                         f"{_pct(cold)} | {delta} | {p} | {_pct(default)} | {delta_default} | "
+                         f"{p_default} |")  # fmt: skip
     return lines
 
 
