@@ -419,3 +419,38 @@ def test_dp3_adroit_file_loads_and_fits_the_env(tmp_path, task, action_dim):
     check_env_fits(shapes, task)
     with pytest.raises(FastDPError, match="action_dim"):
         check_env_fits(shapes, "adroit/door")  # 28-D actions there
+
+
+def test_a_policy_trains_on_door_data_and_evaluates_on_the_door(tmp_path, monkeypatch, capsys):
+    """The chain a user runs on Adroit data: train on a door-shaped dataset (28-D actions, 24-D
+    hand state, 512-point clouds rendered by the `manipulation` camera), then evaluate it closed
+    loop in AdroitHandDoor-v1 with the camera the data names."""
+    import json
+
+    from fastdp.training import TrainConfig, train
+
+    rng = np.random.default_rng(0)
+    buffer = ReplayBuffer.create(
+        tmp_path / "door.zarr", attrs={"task": "adroit/door", "camera": "manipulation"}
+    )
+    for _ in range(2):
+        buffer.append_episode({
+            "point_cloud": rng.normal(size=(12, 512, 3)).astype(np.float32),
+            "state": rng.normal(size=(12, 24)).astype(np.float32),
+            "action": rng.uniform(-1, 1, (12, 28)).astype(np.float32),
+        })  # fmt: skip
+    tiny = {"n_layers": 1, "hidden_dim": 32, "diffusion_step_embed_dim": 32,
+            "encoder_channels": [16, 32], "encoder_out_dim": 16, "state_mlp_dims": [16],
+            "d_state": 4, "num_inference_steps": 2, "warmup_steps": 1}  # fmt: skip
+    config = TrainConfig(epochs=1, batch_size=8, lr_warmup_steps=1, device="cpu", threads=1)
+    train(tmp_path / "door.zarr", tmp_path / "run", tiny, config, progress=False)
+    saved = json.loads((tmp_path / "run" / "config.json").read_text())
+    assert saved["task"] == "adroit/door" and saved["camera"] == "manipulation"
+    assert saved["policy"]["action_dim"] == 28 and saved["policy"]["agent_pos_dim"] == 24
+
+    code, out, err = run_cli(monkeypatch, capsys, "eval", tmp_path / "run", "--episodes", 1,
+                             "--steps", 6, "--out", tmp_path / "eval")  # fmt: skip
+    assert code == 0, err
+    results = json.loads((tmp_path / "eval" / "results.json").read_text())
+    assert results["task"] == "adroit/door" and results["per_episode"][0]["steps"] == 6
+    assert results["per_episode"][0]["error"] is None
