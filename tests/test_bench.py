@@ -221,8 +221,8 @@ def test_presets_load_and_say_what_the_issue_asks():
     assert adroit.tasks == ("adroit/hammer", "adroit/door", "adroit/pen")
     assert "warm-history-5~0.3" in adroit.settings and adroit.data.max_attempts == 40
     demos = load_spec(preset="cpu-demos")
-    assert demos.data.episodes == 40 and demos.budget.budget_minutes == 30
-    assert [demos.train_config(v, 0).max_train_episodes for v in demos.variants] == [10, 20, 40]
+    assert demos.data.episodes == 40 and demos.budget.budget_minutes == 20
+    assert [demos.train_config(v, 0).max_train_episodes for v in demos.variants] == [10, 40, 20]
 
 
 def test_bench_help_names_every_shipped_preset(monkeypatch, capsys):
