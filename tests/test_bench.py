@@ -117,6 +117,15 @@ def test_mcnemar_and_the_pooled_pair_by_hand():
     # 8 pairs: 5 first-only, 1 second-only -> 2 * (1 + 6) / 64
     assert pooled["n"] == 8 and pooled["p_value"] == pytest.approx(14 / 64)
     assert pooled["delta"] == pytest.approx((6 - 2) / 8)
+    # a 4-episode cell pairs with the first 4 episodes of a 6-episode control of the same
+    # eval seed (the same env seeds and noise); another eval seed does not pair
+    short = {"outcomes": first[:4], "eval_seed": 0}
+    pair = stats.paired(short, {"outcomes": second, "eval_seed": 0})
+    assert pair["n"] == 4 and pair["delta"] == pytest.approx((4 - 1) / 4)
+    assert stats.paired(short, {"outcomes": second, "eval_seed": 50}) is None
+    pooled = stats.pooled_pair([{**short, "seed": 0}], [{"outcomes": second, "eval_seed": 0,
+                                                          "seed": 0}])  # fmt: skip
+    assert pooled["n"] == 4
 
 
 def test_fewest_steps_within_cold10_ci():

@@ -19,14 +19,26 @@ def mean_std(values: Sequence[float]) -> tuple[float, float, int] | None:
     return float(np.mean(kept)), float(np.std(kept)), len(kept)
 
 
-def paired(cell: dict, control: dict) -> dict | None:
-    """`cell` minus `control` on the same episodes: difference in success rate and McNemar's
-    exact p; None unless both have per-episode outcomes of equal length."""
+def _common(cell: dict, control: dict) -> tuple[list, list] | None:
+    """The outcomes of the episodes both cells played: episode j of every setting of a run has
+    env seed eval_seed + j and the same noise, so a 50-episode cell pairs with the first 50 of
+    a 100-episode control; None without outcomes or with different eval seeds."""
     a, b = cell.get("outcomes"), control.get("outcomes")
-    if not a or not b or len(a) != len(b):
+    if not a or not b or cell.get("eval_seed") != control.get("eval_seed"):
         return None
+    n = min(len(a), len(b))
+    return list(a[:n]), list(b[:n])
+
+
+def paired(cell: dict, control: dict) -> dict | None:
+    """`cell` minus `control` on the episodes both played (`_common`): difference in success
+    rate, McNemar's exact p and the number of pairs `n`; None when there are none."""
+    common = _common(cell, control)
+    if common is None:
+        return None
+    a, b = common
     test = mcnemar_exact(a, b)
-    return {"delta": (sum(map(bool, a)) - sum(map(bool, b))) / len(a), **test}
+    return {"delta": (sum(map(bool, a)) - sum(map(bool, b))) / len(a), "n": len(a), **test}
 
 
 def pooled_pair(cells: Sequence[dict], controls: Sequence[dict]) -> dict | None:
@@ -36,10 +48,10 @@ def pooled_pair(cells: Sequence[dict], controls: Sequence[dict]) -> dict | None:
     first: list[bool] = []
     second: list[bool] = []
     for cell in cells:
-        control = by_seed.get(cell["seed"])
-        if control and paired(cell, control) is not None:
-            first += cell["outcomes"]
-            second += control["outcomes"]
+        common = _common(cell, by_seed[cell["seed"]]) if cell["seed"] in by_seed else None
+        if common is not None:
+            first += common[0]
+            second += common[1]
     if not first:
         return None
     test = mcnemar_exact(first, second)

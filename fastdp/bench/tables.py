@@ -164,6 +164,8 @@ def _pairs(cells) -> list[str]:
             delta, p = _p(pair)
             if pair is not None:
                 delta = f"{delta} vs {control['setting']}"
+                if pair["n"] < max(c["episodes"], control["episodes"]):
+                    delta += f" (first {pair['n']} episodes)"
             lines.append(f"| {c['setting']} | {c['successes']}/{c['episodes']} | "
                          f"{c['ci95'][0]:.0%}–{c['ci95'][1]:.0%} | {delta} | {p} | "
                          f"{_ms([c])} |")  # fmt: skip
