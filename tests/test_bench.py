@@ -287,8 +287,8 @@ def test_unknown_preset_and_missing_out(tmp_path, monkeypatch, capsys):
 def test_dry_run_lists_the_jobs(tmp_path, monkeypatch, capsys):
     code, out, _ = run_cli(monkeypatch, capsys, "bench", "--preset", "paper-metaworld", "--out",
                            tmp_path / "b", "--dry-run")  # fmt: skip
-    # 3 tasks x (2 fastdp seeds + 1 unet) runs x (9 settings + top5)
-    assert code == 0 and "90 cells" in out and "train:stick-push__unet-small__s0" in out
+    # 3 tasks x (2 fastdp seeds + 1 unet) runs x (12 settings + top5)
+    assert code == 0 and "117 cells" in out and "train:stick-push__unet-small__s0" in out
     assert not (tmp_path / "b").exists()
 
 
