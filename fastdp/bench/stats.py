@@ -48,7 +48,8 @@ def pooled_pair(cells: Sequence[dict], controls: Sequence[dict]) -> dict | None:
     first: list[bool] = []
     second: list[bool] = []
     for cell in cells:
-        common = _common(cell, by_seed[cell["seed"]]) if cell["seed"] in by_seed else None
+        control = by_seed.get(cell["seed"])
+        common = _common(cell, control) if control is not None else None
         if common is not None:
             first += common[0]
             second += common[1]
