@@ -2,7 +2,7 @@
 the hinge?
 
     python benchmarks/door_failures.py RUN [--episodes 20] [--seed 0] [--setting cold-10]
-                                       [--workers 2] [--out results.json]
+                                       [--workers 2] [--threads 1] [--out results.json]
 
 Plays the episodes as `fastdp eval` does (env seeds SEED, SEED + 1, ...: the bench's `final`
 episodes with its default eval seed 0), then replays each episode's executed actions in the
@@ -23,20 +23,14 @@ import numpy as np
 
 def replay_stages(seed: int, actions: list[np.ndarray]) -> dict:
     """Palm-handle distance (min), latch and hinge angles (max) of one replayed episode."""
-    import mujoco
-
     from fastdp.envs import make_env
+    from fastdp.envs.adroit_costs import Probe
 
     env = make_env("adroit/door", obs="state")
     env.reset(seed=seed)
     model, data = env.unwrapped.model, env.unwrapped.data
-    site = {
-        s: mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_SITE, s) for s in ("S_grasp", "S_handle")
-    }
-    joint = {
-        j: model.jnt_qposadr[mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_JOINT, j)]
-        for j in ("latch", "door_hinge")
-    }
+    names = Probe(model, sites=("S_grasp", "S_handle"), joints=("latch", "door_hinge"))
+    site, joint = names.site_ids, names.joint_qpos  # the ids the door cost reads
     stages = {"reach_min": np.inf, "latch_max": 0.0, "hinge_max": 0.0, "success": False}
     for action in actions:
         _, _, _, _, info = env.step(action)
@@ -56,14 +50,18 @@ def main(argv=None) -> dict:
     parser.add_argument("--seed", type=int, default=0, help="env seed of the first episode")
     parser.add_argument("--setting", default="cold-10", help="inference setting (bench grammar)")
     parser.add_argument("--workers", type=int, default=2)
+    parser.add_argument("--threads", type=int, default=1, help="torch threads (the bench's: 1)")
     parser.add_argument("--out", type=Path)
     args = parser.parse_args(argv)
+
+    import torch
 
     from fastdp.bench.settings import chunk_policy, parse_setting
     from fastdp.envs import make_env
     from fastdp.policy import FastDPPolicy
     from fastdp.rollout.runner import ChunkEnvFactory, run_episodes
 
+    torch.set_num_threads(args.threads)  # the summation order, hence the episodes, depend on it
     policy = FastDPPolicy.from_pretrained(args.run, device="cpu")
     cfg = policy.config
     factory = ChunkEnvFactory(
