@@ -10,6 +10,7 @@ import time
 from pathlib import Path
 
 import numpy as np
+import pytest
 from helpers import run_cli
 
 from fastdp.data import ReplayBuffer
@@ -215,21 +216,22 @@ def test_kill_leaves_complete_episodes_and_resume_finishes(tmp_path, monkeypatch
     assert_same(arrays(fresh), arrays(out))
 
 
-def test_resume_after_kill_between_commit_and_attributes(tmp_path, monkeypatch, capsys):
+@pytest.mark.parametrize("left", ["attributes behind", "counter behind"])
+def test_resume_after_kill_between_commit_and_attributes(tmp_path, monkeypatch, capsys, left):
     out = tmp_path / "lag.zarr"
     assert run_cli(monkeypatch, capsys, *short(out, "--episodes", "2", "--seed", "3"))[0] == 0
     expected = arrays(out)
     buffer = ReplayBuffer.open(out, mode="a")
     attrs = buffer.attrs
-    # What a kill right after the second episode's commit leaves: attributes one episode behind.
-    buffer.update_attrs(
-        {
-            "episode_seeds": attrs["episode_seeds"][:1],
-            "episode_attempts": attrs["episode_attempts"][:1],
-            "episode_success": attrs["episode_success"][:1],
-            "next_attempt": 1,
-        }
-    )
+    if left == "attributes behind":
+        # A kill right after the second episode's commit: attributes one episode behind.
+        damage = {key: attrs[key][:1] for key in ("episode_seeds", "episode_attempts")}
+        damage |= {"episode_success": attrs["episode_success"][:1], "next_attempt": 1}
+    else:
+        # A kill inside an older fastdp's attribute update (one key at a time): the lists
+        # written, next_attempt not. The resume once repeated attempt 1 here.
+        damage = {"next_attempt": 1}
+    buffer.update_attrs(damage)
     assert (
         run_cli(monkeypatch, capsys, *short(out, "--episodes", "3", "--seed", "3", "--resume"))[0]
         == 0

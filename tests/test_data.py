@@ -216,6 +216,35 @@ def test_interrupted_append_is_invisible_and_overwritten_by_the_next(tmp_path):
     assert list(ReplayBuffer.open(path).episode_ends) == [120, 150, 160]
 
 
+def test_attribute_update_interrupted_leaves_all_old_or_all_new(tmp_path, monkeypatch):
+    # A collection commits its provenance lists and counter together; a kill between two keys
+    # once left a new episode_attempts beside an old next_attempt, and the resume then repeated an
+    # attempt. Fail every write of the attributes file after the first, as a kill would.
+    path = tmp_path / "demo.zarr"
+    old = {"episode_attempts": [0, 1], "next_attempt": 2, "episode_seeds": [7, 8]}
+    ReplayBuffer.create(path, attrs=old)
+    writes = []
+    real_set = zarr.storage.LocalStore.set
+
+    async def set_then_die(self, key, value):
+        if key.endswith(".zattrs"):
+            writes.append(key)
+            if len(writes) > 1:
+                raise OSError("killed")
+        await real_set(self, key, value)
+
+    monkeypatch.setattr(zarr.storage.LocalStore, "set", set_then_die)
+    new = {"episode_attempts": [0, 1, 2], "next_attempt": 3, "episode_seeds": [7, 8, 9]}
+    try:
+        ReplayBuffer.open(path, mode="a").update_attrs(new)
+    except OSError:
+        pass
+    monkeypatch.undo()
+    attrs = ReplayBuffer.open(path).attrs
+    assert {key: attrs[key] for key in new} in (old, new)
+    assert writes == [".zattrs"]  # one write: nothing can land between the keys
+
+
 def test_interrupted_first_append_leaves_an_empty_valid_buffer(tmp_path):
     path = tmp_path / "demo.zarr"
     ReplayBuffer.create(path)

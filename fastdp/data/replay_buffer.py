@@ -109,7 +109,7 @@ class ReplayBuffer:
             compressors=_blosc_v2(),
             fill_value=0,
         )
-        root.attrs.update(_jsonable({**(attrs or {}), "fastdp_version": fastdp.__version__}))
+        root.update_attributes(_jsonable({**(attrs or {}), "fastdp_version": fastdp.__version__}))
         return cls(root, path, "a")
 
     @classmethod
@@ -261,9 +261,13 @@ class ReplayBuffer:
             raise FastDPError(f"{self.path} is open read-only; open it with mode='a' to append")
 
     def update_attrs(self, attrs: dict) -> None:
-        """Merge `attrs` into the provenance attributes."""
+        """Merge `attrs` into the provenance attributes, in one write of the attributes file.
+
+        (`zarr.Group.attrs.update` writes the file once per key, so a kill between two keys would
+        leave, say, a new `episode_attempts` beside an old `next_attempt`.)
+        """
         self._require_writable()
-        self._root.attrs.update(_jsonable(attrs))
+        self._root.update_attributes(_jsonable(attrs))
 
     def _new_array(self, key: str, value: np.ndarray) -> zarr.Array:
         compressor = _blosc_v2() if self.zarr_format == 2 else _blosc_v3()

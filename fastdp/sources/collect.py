@@ -223,6 +223,10 @@ def _open_for_resume(config: CollectConfig, expected: dict):
     attempts = list(attrs.get("episode_attempts", []))
     success = list(attrs.get("episode_success", []))
     next_attempt = int(attrs.get("next_attempt", 0))
+    if attempts:
+        # Attempts are committed in order. (A kill inside an older fastdp's attribute update,
+        # which wrote one key at a time, could leave next_attempt behind the list.)
+        next_attempt = max(next_attempt, attempts[-1] + 1)
     n = buffer.n_episodes
     if len(attempts) == n - 1:
         # Killed after the episode was committed but before its attributes: it was the attempt
