@@ -475,3 +475,12 @@ def test_ray_missing_is_one_clear_error(monkeypatch):
 def test_spec_of_a_path_must_exist(tmp_path):
     with pytest.raises(FastDPError, match="no spec file"):
         load_spec(Path(tmp_path / "none.toml"))
+
+
+def test_a_collection_short_of_episodes_says_what_to_set_in_the_bench(tmp_path):
+    from fastdp.bench.jobs import collect_job
+
+    # 12 steps are too few for the reach expert to succeed: every attempt fails
+    data = {"episodes": 1, "max_attempts": 1, "max_episode_steps": 12, "num_points": 64}
+    with pytest.raises(FastDPError, match=r"only 0 of 1 .* --set data.max_attempts=N"):
+        collect_job("metaworld/reach", str(tmp_path / "reach.zarr"), {**data, "workers": 1})

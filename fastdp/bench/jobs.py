@@ -52,7 +52,16 @@ def collect_job(task: str, out: str, data: dict) -> dict:
             return {"dataset": out, "episodes": n, "reused": True}
     data = {**data, "expert_config": data.get("expert_config") or None}
     config = CollectConfig(task=task, out=out_path, resume=out_path.exists(), **data)
-    result = collect(config)
+    try:
+        result = collect(config)
+    except FastDPError as exc:
+        if out_path.exists() and ReplayBuffer.open(out_path).n_episodes < data["episodes"]:
+            # collect's own advice names its CLI flags; a bench sets them in the spec
+            raise FastDPError(
+                f"{exc}. In a bench: --set data.max_attempts=N (larger) and rerun the same "
+                "command, which resumes the collection"
+            ) from exc
+        raise
     return {"dataset": out, "episodes": result.kept, "reused": False}
 
 
