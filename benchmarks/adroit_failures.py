@@ -30,6 +30,9 @@ from pathlib import Path
 
 import numpy as np
 
+from fastdp.envs.adroit_costs import _dist, _pen_orientation
+from fastdp.envs.mpc import physics_state
+
 # stage: (its value over one episode, from the probe's (T, ...) readings; threshold; reached when
 # the value is below or above it). Thresholds are what the successful demonstrations reach.
 STAGES = {
@@ -52,10 +55,6 @@ STAGES = {
 }
 
 
-def _dist(a: np.ndarray, b: np.ndarray) -> np.ndarray:
-    return np.linalg.norm(a - b, axis=-1)
-
-
 def _held(p: dict) -> np.ndarray:
     """Per step: the pen within the success radius (7.5 cm) of the palm's goal ball."""
     return _dist(p["Object"], p["eps_ball"]) < 0.075
@@ -68,8 +67,6 @@ def _steps_held(p: dict) -> float:
 
 
 def _alignment(p: dict) -> np.ndarray:
-    from fastdp.envs.adroit_costs import _pen_orientation
-
     pen, goal = _pen_orientation(p)
     return np.sum(pen * goal, axis=-1)
 
@@ -79,15 +76,6 @@ def _probe(task: str, model):
 
     names, _, _ = TASK_COSTS[task]
     return Probe(model, **names)
-
-
-def _physics_state(model, data) -> np.ndarray:
-    import mujoco
-
-    spec = mujoco.mjtState.mjSTATE_FULLPHYSICS
-    state = np.empty(mujoco.mj_stateSize(model, spec))
-    mujoco.mj_getState(model, data, state, spec)
-    return state
 
 
 def stages_of(task: str, probe, states: np.ndarray) -> dict:
@@ -104,11 +92,11 @@ def replay_stages(task: str, seed: int, actions: list[np.ndarray]) -> dict:
     env.reset(seed=seed)
     model, data = env.unwrapped.model, env.unwrapped.data
     probe = _probe(task, model)
-    states, success = [_physics_state(model, data)], False
+    states, success = [physics_state(model, data)], False
     for action in actions:
         _, _, _, _, info = env.step(action)
         success |= bool(info.get("success", False))
-        states.append(_physics_state(model, data))
+        states.append(physics_state(model, data))
     env.close()
     return {**stages_of(task, probe, np.stack(states)), "success": success}
 
@@ -125,12 +113,13 @@ def demo_stages(task: str, dataset: Path) -> list[dict]:
     env.reset(seed=0)
     model, data = env.unwrapped.model, env.unwrapped.data
     probe = _probe(task, model)
+    full_states = buffer["full_state"]  # every step, loaded once
     rows, start = [], 0
     for end in buffer.episode_ends:
         states = []
-        for full_state in buffer["full_state"][start:end]:
+        for full_state in full_states[start:end]:
             restore_full_state(env, np.asarray(full_state, dtype=np.float64))
-            states.append(_physics_state(model, data))
+            states.append(physics_state(model, data))
         rows.append(stages_of(task, probe, np.stack(states)))
         start = end
     env.close()

@@ -43,7 +43,7 @@ def run_job(job: Job) -> dict:
 
 def collect_job(task: str, out: str, data: dict) -> dict:
     from fastdp.data import ReplayBuffer
-    from fastdp.sources.collect import CollectConfig, collect
+    from fastdp.sources.collect import AttemptsExhausted, CollectConfig, collect
 
     out_path = Path(out)
     if out_path.exists():
@@ -54,14 +54,11 @@ def collect_job(task: str, out: str, data: dict) -> dict:
     config = CollectConfig(task=task, out=out_path, resume=out_path.exists(), **data)
     try:
         result = collect(config)
-    except FastDPError as exc:
-        if out_path.exists() and ReplayBuffer.open(out_path).n_episodes < data["episodes"]:
-            # collect's own advice names its CLI flags; a bench sets them in the spec
-            raise FastDPError(
-                f"{exc}. In a bench: --set data.max_attempts=N (larger) and rerun the same "
-                "command, which resumes the collection"
-            ) from exc
-        raise
+    except AttemptsExhausted as exc:  # its advice names collect's CLI flags; a bench has a spec
+        raise FastDPError(
+            f"{exc}. In a bench: --set data.max_attempts=N (larger) and rerun the same command, "
+            "which resumes the collection"
+        ) from exc
     return {"dataset": out, "episodes": result.kept, "reused": False}
 
 

@@ -22,6 +22,17 @@ from fastdp.errors import FastDPError
 MAX_THREADS = 2  # rollouts share the machine with rendering and other jobs
 
 
+def physics_state(model, data) -> np.ndarray:
+    """The full physics state (mjSTATE_FULLPHYSICS) of `data`: what `mujoco.rollout` takes and
+    `adroit_costs.Probe` reads."""
+    import mujoco
+
+    spec = mujoco.mjtState.mjSTATE_FULLPHYSICS
+    state = np.empty(mujoco.mj_stateSize(model, spec))
+    mujoco.mj_getState(model, data, state, spec)
+    return state
+
+
 @dataclass(frozen=True)
 class MPCConfig:
     """Planner knobs; `fastdp collect --expert-config KEY=VALUE` overrides any of them."""
@@ -120,11 +131,7 @@ class MPCPlanner:
 
     def physics_state(self, data) -> np.ndarray:
         """The full physics state of `data`, in the layout `mujoco.rollout` takes."""
-        import mujoco
-
-        state = np.empty(mujoco.mj_stateSize(self.model, self.spec))
-        mujoco.mj_getState(self.model, data, state, self.spec)
-        return state
+        return physics_state(self.model, data)
 
     def step(self, state: np.ndarray) -> np.ndarray:
         """The action (nu,) to execute now from physics `state`; shifts the plan by one."""

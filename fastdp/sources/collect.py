@@ -89,6 +89,10 @@ class CollectResult:
     episode_seeds: list[int] = field(default_factory=list)
 
 
+class AttemptsExhausted(FastDPError):
+    """The attempt bound was reached before enough episodes succeeded (the kept ones are saved)."""
+
+
 def attempt_seed(seed: int, attempt: int) -> int:
     """The env seed of attempt `attempt`: a function of (seed, attempt) only."""
     return int(np.random.SeedSequence([int(seed), int(attempt)]).generate_state(1)[0])
@@ -282,7 +286,7 @@ def collect(
         ledger.seeds,
     )
     if ledger.kept < config.episodes:
-        raise FastDPError(
+        raise AttemptsExhausted(
             f"only {ledger.kept} of {config.episodes} episodes succeeded within {max_attempts} "
             f"attempts; {config.out} holds the {ledger.kept} kept episodes (pass --resume with a "
             "larger --max-attempts)"
