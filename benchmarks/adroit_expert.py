@@ -2,7 +2,8 @@
 
     python benchmarks/adroit_expert.py [--tasks door relocate hammer pen] [--episodes 20]
                                        [--seed 0] [--expert-config KEY=VALUE ...] [--workers 2]
-                                       [--full-length] [--out benchmarks/results/adroit_expert.json]
+                                       [--full-length] [--stages]
+                                       [--out benchmarks/results/adroit_expert.json]
 
 Episode `i` of a task uses the seed `fastdp collect --seed SEED` gives attempt `i`, so the
 successes here are the ones a collection with the same seed keeps. Episodes run in the
@@ -12,7 +13,10 @@ either way); `--full-length` runs the task's whole length, as `fastdp collect` d
 runs episodes in that many processes, each expert planning on one thread (as `fastdp collect
 --workers` does). Columns: success (episodes whose env success flag was ever true), planning ms
 per env step (median and 90th percentile of `expert.act`), env steps/s of one worker and seconds
-per episode (planning + physics, to first success or the end).
+per episode (planning + physics, to first success or the end). `--stages` also reads, for door,
+hammer and pen, each episode's stages from its physics states (`adroit_failures.STAGES`: e.g.
+hammer's closest palm-handle distance, highest lift, closest head-nail and nail-goal distances)
+and prints how many failed episodes reached each.
 """
 
 from __future__ import annotations
@@ -26,15 +30,18 @@ import time
 from pathlib import Path
 
 import numpy as np
+from adroit_failures import STAGES, _probe, stages_of  # this folder's script
 
 from fastdp.envs import make_env, make_expert
+from fastdp.envs.mpc import physics_state
 from fastdp.sources.collect import attempt_seed
 
 _WORKER: dict = {}  # one env and expert per (task, settings) in each worker process
 
 
-def run_episode(task: str, settings: dict, seed: int, full_length: bool) -> dict:
-    """One seeded expert episode; its success, first success step, time and planning times."""
+def run_episode(task: str, settings: dict, seed: int, full_length: bool, stages: bool) -> dict:
+    """One seeded expert episode; its success, first success step, time and planning times
+    (and with `stages`, the values of adroit_failures.STAGES along it)."""
     key = (task, json.dumps(settings, sort_keys=True))
     if key not in _WORKER:
         _WORKER.clear()
@@ -44,14 +51,21 @@ def run_episode(task: str, settings: dict, seed: int, full_length: bool) -> dict
     _, info = env.reset(seed=seed)
     expert.reset(seed)
     done, first, t = False, None, 0
+    sim = env.unwrapped
+    states = [physics_state(sim.model, sim.data)]
     while not done:
         _, _, terminated, truncated, info = env.step(expert.act(info["full_state"]))
+        if stages:
+            states.append(physics_state(sim.model, sim.data))
         if info["success"] and first is None:
             first = t
         t += 1
         done = terminated or truncated or (first is not None and not full_length)
     config = expert.config
+    name = task.split("/")[1]
+    read = stages and name in STAGES
     return {
+        "stages": stages_of(name, _probe(name, sim.model), np.stack(states)) if read else None,
         "success": first is not None,
         "first_success_step": first,
         "steps": t,
@@ -61,9 +75,11 @@ def run_episode(task: str, settings: dict, seed: int, full_length: bool) -> dict
     }
 
 
-def run_task(task: str, episodes: int, seed: int, settings: dict, pool, full_length: bool):
+def run_task(
+    task: str, episodes: int, seed: int, settings: dict, pool, full_length: bool, stages: bool
+):
     futures = [
-        pool.submit(run_episode, task, settings, attempt_seed(seed, i), full_length)
+        pool.submit(run_episode, task, settings, attempt_seed(seed, i), full_length, stages)
         for i in range(episodes)
     ]
     results = []
@@ -86,6 +102,7 @@ def run_task(task: str, episodes: int, seed: int, settings: dict, pool, full_len
         "env_steps_per_s": sum(r["steps"] for r in results) / sum(seconds),
         "episode_s": float(np.mean(seconds)),
         "expert_config": results[0]["expert_config"],
+        "stages": [r["stages"] for r in results],
     }
 
 
@@ -97,13 +114,15 @@ def main() -> None:
     parser.add_argument("--expert-config", nargs="*", default=[], metavar="KEY=VALUE")
     parser.add_argument("--workers", type=int, default=min(2, os.cpu_count() or 1))
     parser.add_argument("--full-length", action="store_true", help="do not stop at success")
+    parser.add_argument("--stages", action="store_true", help="read the episodes' stages")
     parser.add_argument("--out", type=Path, default=Path("benchmarks/results/adroit_expert.json"))
     args = parser.parse_args()
     settings = {"threads": "1"} | dict(item.split("=", 1) for item in args.expert_config)
+    flags = (args.full_length, args.stages)
     context = multiprocessing.get_context("spawn")
     with cf.ProcessPoolExecutor(args.workers, mp_context=context) as pool:
         rows = [
-            run_task(f"adroit/{t}", args.episodes, args.seed, settings, pool, args.full_length)
+            run_task(f"adroit/{t}", args.episodes, args.seed, settings, pool, *flags)
             for t in args.tasks
         ]
     print(f"\n{os.cpu_count()} CPUs, load average {os.getloadavg()[0]:.1f} at the end")
@@ -117,6 +136,17 @@ def main() -> None:
             f"({100 * r['success_rate']:.0f}%) | {r['plan_ms_median']:.0f}, {r['plan_ms_p90']:.0f} "
             f"| {r['env_steps_per_s']:.1f} | {r['episode_s']:.0f} |"
         )
+    for r in rows:
+        if r["stages"][0] is None:
+            continue
+        pairs = zip(r["stages"], r["first_success_step"], strict=True)
+        failed = [st for st, first in pairs if first is None]
+        print(f"\n{r['task']}: stages reached by the {len(failed)} failed episodes (median value)")
+        for name, (_, threshold, side) in STAGES[r["task"].split("/")[1]].items():
+            values = [st[name] for st in failed]
+            hit = sum(v < threshold if side == "below" else v > threshold for v in values)
+            median = float(np.median(values)) if values else float("nan")
+            print(f"  {name} {side} {threshold}: {hit} ({median:.3g})")
     args.out.parent.mkdir(parents=True, exist_ok=True)
     record = {"rows": rows, "workers": args.workers, "load_average": os.getloadavg()}
     args.out.write_text(json.dumps(record, indent=1))

@@ -8,6 +8,7 @@ import json
 import math
 from pathlib import Path
 
+import numpy as np
 import pytest
 import tomllib
 from helpers import run_cli
@@ -484,3 +485,20 @@ def test_a_collection_short_of_episodes_says_what_to_set_in_the_bench(tmp_path):
     data = {"episodes": 1, "max_attempts": 1, "max_episode_steps": 12, "num_points": 64}
     with pytest.raises(FastDPError, match=r"only 0 of 1 .* --set data.max_attempts=N"):
         collect_job("metaworld/reach", str(tmp_path / "reach.zarr"), {**data, "workers": 1})
+
+
+def test_a_dataset_of_other_expert_settings_is_not_reused(tmp_path):
+    from fastdp.bench.jobs import collect_job
+    from fastdp.data import ReplayBuffer
+    from fastdp.envs.make import expert_settings
+
+    pytest.importorskip("gymnasium_robotics", reason="the adroit extra is not installed")
+    out = tmp_path / "hammer.zarr"
+    older = {**expert_settings("adroit/hammer"), "horizon": 20, "knots": 3}  # a past default
+    buffer = ReplayBuffer.create(out, attrs={"expert_config": older})
+    buffer.append_episode({"action": np.zeros((2, 26), np.float32)})
+    data = {"episodes": 1, "workers": 1}
+    with pytest.raises(FastDPError, match=r"collected with expert settings .*'horizon': 20"):
+        collect_job("adroit/hammer", str(out), data)
+    reused = collect_job("adroit/hammer", str(out), {**data, "expert_config": older})
+    assert reused["reused"] and ReplayBuffer.open(out).n_episodes == 1

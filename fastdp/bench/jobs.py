@@ -47,9 +47,10 @@ def collect_job(task: str, out: str, data: dict) -> dict:
 
     out_path = Path(out)
     if out_path.exists():
-        n = ReplayBuffer.open(out_path).n_episodes
-        if n >= data["episodes"]:
-            return {"dataset": out, "episodes": n, "reused": True}
+        buffer = ReplayBuffer.open(out_path)
+        _same_expert(buffer, task, data.get("expert_config") or None, out)
+        if buffer.n_episodes >= data["episodes"]:
+            return {"dataset": out, "episodes": buffer.n_episodes, "reused": True}
     data = {**data, "expert_config": data.get("expert_config") or None}
     config = CollectConfig(task=task, out=out_path, resume=out_path.exists(), **data)
     try:
@@ -60,6 +61,20 @@ def collect_job(task: str, out: str, data: dict) -> dict:
             "which resumes the collection"
         ) from exc
     return {"dataset": out, "episodes": result.kept, "reused": False}
+
+
+def _same_expert(buffer, task: str, expert_config: dict | None, out: str) -> None:
+    """FastDPError when the dataset's expert settings are not what this bench would collect
+    with now (a changed default included): reusing it would train on another expert's data."""
+    from fastdp.envs.make import expert_settings
+
+    recorded, wanted = buffer.attrs.get("expert_config"), expert_settings(task, expert_config)
+    if recorded != wanted:
+        raise FastDPError(
+            f"{out} was collected with expert settings {recorded}, this bench collects with "
+            f"{wanted}: move the dataset (and the runs trained on it) aside, or set "
+            "data.expert_config to the recorded settings"
+        )
 
 
 def train_job(dataset: str, run: str, policy: dict, train: dict) -> dict:
