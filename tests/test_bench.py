@@ -4,11 +4,11 @@ process pool and the Ray backend."""
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import math
 from pathlib import Path
 
-import numpy as np
 import pytest
 import tomllib
 from helpers import run_cli
@@ -418,10 +418,10 @@ def test_pool_backend_runs_jobs_in_processes(bench):
     from fastdp.bench.backends import PoolBackend
     from fastdp.bench.jobs import Job
 
-    _spec, out, _data = bench
+    spec_path, out, _data = bench
     backend = PoolBackend(2)
     try:
-        data = {"episodes": 2, "num_points": 64}
+        data = dataclasses.asdict(load_spec(spec_path).data)  # what the bench collected with
         args = {"task": "metaworld/drawer-close", "data": data}
         job = Job("collect", "c", {**args, "out": str(out / "data" / "drawer-close.zarr")})
         handle = backend.submit(job)
@@ -487,18 +487,21 @@ def test_a_collection_short_of_episodes_says_what_to_set_in_the_bench(tmp_path):
         collect_job("metaworld/reach", str(tmp_path / "reach.zarr"), {**data, "workers": 1})
 
 
-def test_a_dataset_of_other_expert_settings_is_not_reused(tmp_path):
+def test_a_dataset_of_other_settings_is_not_reused(tmp_path):
     from fastdp.bench.jobs import collect_job
     from fastdp.data import ReplayBuffer
-    from fastdp.envs.make import expert_settings
 
     pytest.importorskip("gymnasium_robotics", reason="the adroit extra is not installed")
     out = tmp_path / "hammer.zarr"
-    older = {**expert_settings("adroit/hammer"), "horizon": 20, "knots": 3}  # a past default
-    buffer = ReplayBuffer.create(out, attrs={"expert_config": older})
-    buffer.append_episode({"action": np.zeros((2, 26), np.float32)})
-    data = {"episodes": 1, "workers": 1}
-    with pytest.raises(FastDPError, match=r"collected with expert settings .*'horizon': 20"):
-        collect_job("adroit/hammer", str(out), data)
-    reused = collect_job("adroit/hammer", str(out), {**data, "expert_config": older})
+    planner = {"samples": 4, "horizon": 2, "knots": 2}
+    data = {"episodes": 1, "workers": 1, "keep_failures": True, "max_episode_steps": 2}
+    data = {**data, "num_points": 64, "expert_config": planner}
+    assert not collect_job("adroit/hammer", str(out), data)["reused"]
+    # a changed planner (or planner default), a changed cloud: collect's resume check names it
+    other_expert = {**data, "expert_config": {**planner, "horizon": 3}}
+    with pytest.raises(FastDPError, match=r"collected with expert_config=.*'horizon': 2.*data\.\*"):
+        collect_job("adroit/hammer", str(out), other_expert)
+    with pytest.raises(FastDPError, match=r"collected with num_points=64.* aside"):
+        collect_job("adroit/hammer", str(out), {**data, "num_points": 128})
+    reused = collect_job("adroit/hammer", str(out), data)
     assert reused["reused"] and ReplayBuffer.open(out).n_episodes == 1

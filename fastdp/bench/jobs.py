@@ -42,15 +42,16 @@ def run_job(job: Job) -> dict:
 
 
 def collect_job(task: str, out: str, data: dict) -> dict:
-    from fastdp.data import ReplayBuffer
-    from fastdp.sources.collect import AttemptsExhausted, CollectConfig, collect
+    """Collect (or resume) the task's demonstrations; a dataset that already holds enough
+    episodes is reused once collect's resume check has passed every recorded setting."""
+    from fastdp.sources.collect import (
+        AttemptsExhausted,
+        CollectConfig,
+        ResumeMismatch,
+        collect,
+    )
 
     out_path = Path(out)
-    if out_path.exists():
-        buffer = ReplayBuffer.open(out_path)
-        _same_expert(buffer, task, data.get("expert_config") or None, out)
-        if buffer.n_episodes >= data["episodes"]:
-            return {"dataset": out, "episodes": buffer.n_episodes, "reused": True}
     data = {**data, "expert_config": data.get("expert_config") or None}
     config = CollectConfig(task=task, out=out_path, resume=out_path.exists(), **data)
     try:
@@ -60,21 +61,12 @@ def collect_job(task: str, out: str, data: dict) -> dict:
             f"{exc}. In a bench: --set data.max_attempts=N (larger) and rerun the same command, "
             "which resumes the collection"
         ) from exc
-    return {"dataset": out, "episodes": result.kept, "reused": False}
-
-
-def _same_expert(buffer, task: str, expert_config: dict | None, out: str) -> None:
-    """FastDPError when the dataset's expert settings are not what this bench would collect
-    with now (a changed default included): reusing it would train on another expert's data."""
-    from fastdp.envs.make import expert_settings
-
-    recorded, wanted = buffer.attrs.get("expert_config"), expert_settings(task, expert_config)
-    if recorded != wanted:
+    except ResumeMismatch as exc:  # reusing it would train on other demonstrations
         raise FastDPError(
-            f"{out} was collected with expert settings {recorded}, this bench collects with "
-            f"{wanted}: move the dataset (and the runs trained on it) aside, or set "
-            "data.expert_config to the recorded settings"
-        )
+            f"{exc}. In a bench: move the dataset (and the runs trained on it) aside, or set "
+            "data.* to the recorded values"
+        ) from exc
+    return {"dataset": out, "episodes": result.kept, "reused": result.steps == 0}
 
 
 def train_job(dataset: str, run: str, policy: dict, train: dict) -> dict:

@@ -93,6 +93,10 @@ class AttemptsExhausted(FastDPError):
     """The attempt bound was reached before enough episodes succeeded (the kept ones are saved)."""
 
 
+class ResumeMismatch(FastDPError):
+    """A dataset to resume was collected with other settings (task, camera, expert, ...)."""
+
+
 def attempt_seed(seed: int, attempt: int) -> int:
     """The env seed of attempt `attempt`: a function of (seed, attempt) only."""
     return int(np.random.SeedSequence([int(seed), int(attempt)]).generate_state(1)[0])
@@ -219,7 +223,7 @@ def _open_for_resume(config: CollectConfig, expected: dict):
     attrs = buffer.attrs
     for key in _RESUME_KEYS:
         if attrs.get(key) != expected[key]:
-            raise FastDPError(
+            raise ResumeMismatch(
                 f"cannot resume {config.out}: it was collected with {key}={attrs.get(key)!r}, "
                 f"this run asks for {key}={expected[key]!r}"
             )
