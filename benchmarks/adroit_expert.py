@@ -13,7 +13,8 @@ either way); `--full-length` runs the task's whole length, as `fastdp collect` d
 runs episodes in that many processes, each expert planning on one thread (as `fastdp collect
 --workers` does). Columns: success (episodes whose env success flag was ever true), planning ms
 per env step (median and 90th percentile of `expert.act`), env steps/s of one worker and seconds
-per episode (planning + physics, to first success or the end). `--stages` also reads, for door,
+per episode (planning + physics, to first success or the end), action roughness (1 - lag-1
+autocorrelation of the executed actions, `action_roughness.py`). `--stages` also reads, for door,
 hammer and pen, each episode's stages from its physics states (`adroit_failures.STAGES`: e.g.
 hammer's closest palm-handle distance, highest lift, closest head-nail and nail-goal distances)
 and prints how many failed episodes reached each.
@@ -30,7 +31,8 @@ import time
 from pathlib import Path
 
 import numpy as np
-from adroit_failures import STAGES, _probe, stages_of  # this folder's script
+from action_roughness import roughness  # this folder's scripts
+from adroit_failures import STAGES, _probe, stages_of
 
 from fastdp.envs import make_env, make_expert
 from fastdp.envs.mpc import physics_state
@@ -52,23 +54,25 @@ def run_episode(task: str, settings: dict, seed: int, full_length: bool, stages:
     expert.reset(seed)
     done, first, t = False, None, 0
     sim = env.unwrapped
-    states = [physics_state(sim.model, sim.data)]
+    name = task.split("/")[1]
+    read = stages and name in STAGES
+    states, actions = [physics_state(sim.model, sim.data)] if read else [], []
     while not done:
-        _, _, terminated, truncated, info = env.step(expert.act(info["full_state"]))
-        if stages:
+        actions.append(expert.act(info["full_state"]))
+        _, _, terminated, truncated, info = env.step(actions[-1])
+        if read:
             states.append(physics_state(sim.model, sim.data))
         if info["success"] and first is None:
             first = t
         t += 1
         done = terminated or truncated or (first is not None and not full_length)
     config = expert.config
-    name = task.split("/")[1]
-    read = stages and name in STAGES
     return {
         "stages": stages_of(name, _probe(name, sim.model), np.stack(states)) if read else None,
         "success": first is not None,
         "first_success_step": first,
         "steps": t,
+        "roughness": roughness(np.stack(actions)),
         "seconds": time.perf_counter() - start,
         "plan_seconds": expert.plan_seconds[planned:],
         "expert_config": {k: getattr(config, k) for k in config.__dataclass_fields__},
@@ -101,6 +105,7 @@ def run_task(
         "plan_ms_p90": float(np.percentile(plan_ms, 90)),
         "env_steps_per_s": sum(r["steps"] for r in results) / sum(seconds),
         "episode_s": float(np.mean(seconds)),
+        "action_roughness": float(np.nanmean([r["roughness"] for r in results])),
         "expert_config": results[0]["expert_config"],
         "stages": [r["stages"] for r in results],
     }
@@ -127,14 +132,15 @@ def main() -> None:
         ]
     print(f"\n{os.cpu_count()} CPUs, load average {os.getloadavg()[0]:.1f} at the end")
     print(
-        "| task | episodes | success | planning ms/step (median, p90) | env steps/s | s/episode |"
+        "| task | episodes | success | planning ms/step (median, p90) | env steps/s | s/episode "
+        "| action roughness |"
     )
-    print("|---|---|---|---|---|---|")
+    print("|---|---|---|---|---|---|---|")
     for r in rows:
         print(
             f"| {r['task']} | {r['episodes']} | {r['successes']}/{r['episodes']} "
             f"({100 * r['success_rate']:.0f}%) | {r['plan_ms_median']:.0f}, {r['plan_ms_p90']:.0f} "
-            f"| {r['env_steps_per_s']:.1f} | {r['episode_s']:.0f} |"
+            f"| {r['env_steps_per_s']:.1f} | {r['episode_s']:.0f} | {r['action_roughness']:.3f} |"
         )
     for r in rows:
         if r["stages"][0] is None:

@@ -503,5 +503,9 @@ def test_a_dataset_of_other_settings_is_not_reused(tmp_path):
         collect_job("adroit/hammer", str(out), other_expert)
     with pytest.raises(FastDPError, match=r"collected with num_points=64.* aside"):
         collect_job("adroit/hammer", str(out), {**data, "num_points": 128})
+    # recorded before a planner knob existed: read with the knob's class default (off)
+    buffer = ReplayBuffer.open(out, mode="a")
+    older = {k: v for k, v in buffer.attrs["expert_config"].items() if k != "smoothness"}
+    buffer.update_attrs({"expert_config": older})
     reused = collect_job("adroit/hammer", str(out), data)
     assert reused["reused"] and ReplayBuffer.open(out).n_episodes == 1

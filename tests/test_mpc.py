@@ -80,6 +80,15 @@ def test_planner_drives_a_slide_to_its_optimum(temperature):
     assert abs(data.qpos[0] - TARGET) < 0.03 and abs(data.qvel[0]) < 0.1
 
 
+def test_smoothness_makes_the_executed_actions_change_less():
+    rough = run_slide(*slide_planner(), 150)
+    planner, model, data = slide_planner(smoothness=1.0)
+    smooth = run_slide(planner, model, data, 150)
+    assert abs(data.qpos[0] - TARGET) < 0.03  # still reaches the optimum
+    change = [np.mean(np.diff(a) ** 2) for a in (rough, smooth)]
+    assert change[1] < 0.5 * change[0]
+
+
 def test_rollout_states_are_those_of_mj_step():
     planner, model, data = slide_planner()
     plans = np.full((1, planner.config.horizon, 1), 0.7)
@@ -105,6 +114,7 @@ def test_same_seed_same_actions_other_seed_others():
         ({"threads": "8"}, "threads must be at most 2"),
         ({"noise_std": "-1"}, "noise_std must be in (0, 2]"),
         ({"temperature": "-0.5"}, "temperature must be >= 0"),
+        ({"smoothness": "-1"}, "smoothness must be >= 0"),
         ({"horizon": "ten"}, "horizon must be an integer, got 'ten'"),
         ({"sampels": "8"}, "unknown expert setting 'sampels'"),
     ],

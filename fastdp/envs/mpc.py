@@ -35,7 +35,10 @@ def physics_state(model, data) -> np.ndarray:
 
 @dataclass(frozen=True)
 class MPCConfig:
-    """Planner knobs; `fastdp collect --expert-config KEY=VALUE` overrides any of them."""
+    """Planner knobs; `fastdp collect --expert-config KEY=VALUE` overrides any of them.
+
+    A knob added later gets a class default that plans as before it existed, so a dataset
+    recorded without it reads as collected with that default (`recorded_settings`)."""
 
     samples: int = 32  # K rollouts per iteration, the nominal plan included
     horizon: int = 16  # H env steps looked ahead
@@ -45,6 +48,9 @@ class MPCConfig:
     temperature: float = 0.1  # MPPI temperature, relative to the cost spread; 0: best sample
     replan_every: int = 1  # env steps executed from one plan before the next search
     threads: int = 1  # mujoco.rollout threads (at most MAX_THREADS)
+    # cost weight of the mean squared change of the action per env step along a plan, from the
+    # last executed action on (0: off); smoother demonstrations, at some cost in reactivity
+    smoothness: float = 0.0
 
     def validated(self) -> MPCConfig:
         """This config, or FastDPError naming the first impossible value."""
@@ -69,6 +75,8 @@ class MPCConfig:
             raise FastDPError(f"expert noise_std must be in (0, 2], got {self.noise_std}")
         if not (0.0 <= self.temperature < float("inf")):
             raise FastDPError(f"expert temperature must be >= 0, got {self.temperature}")
+        if not (0.0 <= self.smoothness < float("inf")):
+            raise FastDPError(f"expert smoothness must be >= 0, got {self.smoothness}")
         return self
 
     def with_overrides(self, overrides: dict[str, object] | None) -> MPCConfig:
@@ -122,12 +130,14 @@ class MPCPlanner:
         self.plan = np.zeros((self.config.horizon, model.nu))
         self.rng = np.random.default_rng(0)
         self._since_search = self.config.replan_every  # search at the first step
+        self.last_action = self.plan[0].copy()  # what the smoothness term starts from
 
     def reset(self, initial_action: np.ndarray, seed: int) -> None:
         """Start an episode: a plan that holds `initial_action`, noise from `seed`."""
         self.plan = np.tile(np.clip(initial_action, -1.0, 1.0), (self.config.horizon, 1))
         self.rng = np.random.default_rng(seed)
         self._since_search = self.config.replan_every
+        self.last_action = self.plan[0].copy()
 
     def physics_state(self, data) -> np.ndarray:
         """The full physics state of `data`, in the layout `mujoco.rollout` takes."""
@@ -140,6 +150,7 @@ class MPCPlanner:
                 self.search(state)
             self._since_search = 0
         action = self.plan[0].copy()
+        self.last_action = action
         self.plan = np.concatenate([self.plan[1:], self.plan[-1:]])
         self._since_search += 1
         return action
@@ -150,6 +161,8 @@ class MPCPlanner:
         candidates = self.sample_plans()  # (K, H, nu), candidates[0] is the nominal
         states = self.rollout(state, candidates)  # (K, H, nstate)
         costs = np.asarray(self.cost(states), dtype=np.float64)
+        if cfg.smoothness > 0:
+            costs = costs + cfg.smoothness * self.action_change(candidates)
         costs = np.where(np.isfinite(costs), costs, np.inf)
         best = int(np.argmin(costs))
         if cfg.temperature == 0 or not np.isfinite(costs).any():
@@ -163,6 +176,13 @@ class MPCPlanner:
             weights /= weights.sum()
             self.plan = np.clip(np.tensordot(weights, candidates, axes=1), -1.0, 1.0)
         return costs
+
+    def action_change(self, plans: np.ndarray) -> np.ndarray:
+        """(K,) mean squared change per env step of each plan (K, H, nu), the step from the last
+        executed action included."""
+        start = np.broadcast_to(self.last_action, (len(plans), 1, plans.shape[2]))
+        steps = np.diff(np.concatenate([start, plans], axis=1), axis=1)
+        return np.mean(steps**2, axis=(1, 2))
 
     def sample_plans(self) -> np.ndarray:
         """The nominal plan and K-1 smooth perturbations of it: (K, H, nu) in [-1, 1]."""
@@ -202,3 +222,9 @@ class MPCPlanner:
         if self._pool is not None:
             self._pool.close()
             self._pool = None
+
+
+def recorded_settings(recorded: dict) -> dict:
+    """A dataset's recorded planner settings with the knobs added since filled in (their class
+    defaults: what the planner did before they existed)."""
+    return {**dataclasses.asdict(MPCConfig()), **recorded}

@@ -222,9 +222,14 @@ def _open_for_resume(config: CollectConfig, expected: dict):
     buffer = ReplayBuffer.open(config.out, mode="a")
     attrs = buffer.attrs
     for key in _RESUME_KEYS:
-        if attrs.get(key) != expected[key]:
+        recorded = attrs.get(key)
+        if key == "expert_config" and isinstance(recorded, dict):
+            from fastdp.envs.mpc import recorded_settings
+
+            recorded = recorded_settings(recorded)
+        if recorded != expected[key]:
             raise ResumeMismatch(
-                f"cannot resume {config.out}: it was collected with {key}={attrs.get(key)!r}, "
+                f"cannot resume {config.out}: it was collected with {key}={recorded!r}, "
                 f"this run asks for {key}={expected[key]!r}"
             )
     seeds = list(attrs.get("episode_seeds", []))
