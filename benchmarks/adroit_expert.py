@@ -17,7 +17,7 @@ per episode (planning + physics, to first success or the end), action roughness 
 autocorrelation of the executed actions, `action_roughness.py`). `--stages` also reads, for door,
 hammer and pen, each episode's stages from its physics states (`adroit_failures.STAGES`: e.g.
 hammer's closest palm-handle distance, highest lift, closest head-nail and nail-goal distances)
-and prints how many failed episodes reached each.
+and prints how many failed episodes reached each (`adroit_failures.stage_counts`).
 """
 
 from __future__ import annotations
@@ -32,7 +32,7 @@ from pathlib import Path
 
 import numpy as np
 from action_roughness import roughness  # this folder's scripts
-from adroit_failures import STAGES, _probe, stages_of
+from adroit_failures import STAGES, _probe, stage_counts, stages_of
 
 from fastdp.envs import make_env, make_expert
 from fastdp.envs.mpc import physics_state
@@ -147,12 +147,9 @@ def main() -> None:
             continue
         pairs = zip(r["stages"], r["first_success_step"], strict=True)
         failed = [st for st, first in pairs if first is None]
-        print(f"\n{r['task']}: stages reached by the {len(failed)} failed episodes (median value)")
-        for name, (_, threshold, side) in STAGES[r["task"].split("/")[1]].items():
-            values = [st[name] for st in failed]
-            hit = sum(v < threshold if side == "below" else v > threshold for v in values)
-            median = float(np.median(values)) if values else float("nan")
-            print(f"  {name} {side} {threshold}: {hit} ({median:.3g})")
+        print(f"\n{r['task']}: stages reached by the {len(failed)} failed episodes")
+        for key, value in stage_counts(r["task"].split("/")[1], failed).items():
+            print(f"  {key}: {value}")
     args.out.parent.mkdir(parents=True, exist_ok=True)
     record = {"rows": rows, "workers": args.workers, "load_average": os.getloadavg()}
     args.out.write_text(json.dumps(record, indent=1))
