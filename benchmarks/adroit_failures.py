@@ -13,7 +13,10 @@ simulator along the episode, with the names and sites of the expert's task cost
 
 - door: closest palm-handle distance, largest latch and hinge angles (success: hinge >= 1.35 rad);
 - hammer: closest palm-handle distance, highest hammer lift, closest head-nail distance, closest
-  nail-goal distance (success: nail within 1 cm of its goal);
+  nail-goal distance (success: nail within 1 cm of its goal); and the grasp: steps at which the
+  hammer is held (2 cm or more above its start, touched by two or more hand bodies), those of
+  them with the thumb on it, and the median finger flexion (0: straight, 1: bent by 1 rad, as in
+  the expert's grasp cost) while the palm is within 7 cm of the hammer;
 - pen: steps until the pen first leaves the palm (7.5 cm, the success radius), best pen-goal
   alignment (cosine; success: > 0.95 while held), best alignment while held.
 
@@ -30,7 +33,7 @@ from pathlib import Path
 
 import numpy as np
 
-from fastdp.envs.adroit_costs import _dist, _pen_orientation
+from fastdp.envs.adroit_costs import FLEXION_JOINTS, _dist, _pen_orientation
 from fastdp.envs.mpc import physics_state
 
 # stage: (its value over one episode, from the probe's (T, ...) readings; threshold; reached when
@@ -46,6 +49,9 @@ STAGES = {
         "lift_max": (lambda p: np.max(p["Object"][:, 2] - p["Object"][0, 2]), 0.05, "above"),
         "head_nail_min": (lambda p: np.min(_dist(p["tool"], p["S_target"])), 0.08, "below"),
         "nail_goal_min": (lambda p: np.min(_dist(p["S_target"], p["nail_goal"])), 0.05, "below"),
+        "held_steps": (lambda p: float(np.sum(_held_hammer(p))), 20, "above"),
+        "thumb_steps": (lambda p: float(np.sum(p["thumb"] & _held_hammer(p))), 10, "above"),
+        "flexion_near": (lambda p: _flexion_near(p), 0.5, "above"),
     },
     "pen": {
         "held_steps": (lambda p: _steps_held(p), 30, "above"),
@@ -66,6 +72,51 @@ def _steps_held(p: dict) -> float:
     return float(np.argmax(dropped) if dropped.any() else len(dropped))
 
 
+def _held_hammer(p: dict) -> np.ndarray:
+    """Per step: the hammer 2 cm or more above where it started and touched by two or more
+    hand bodies (a grasp, or fingers hooked under the handle)."""
+    return (p["Object"][:, 2] - p["Object"][0, 2] > 0.02) & (p["hand_bodies"] >= 2)
+
+
+def _flexion_near(p: dict) -> float:
+    """Median finger flexion while the palm is within 7 cm of the hammer (at the closest step if
+    it never is)."""
+    flexion = np.mean(np.clip(np.stack([p[j] for j in FLEXION_JOINTS], axis=-1), 0.0, 1.0), -1)
+    reach = _dist(p["S_grasp"], p["Object"])
+    near = reach < 0.07
+    return float(np.median(flexion[near]) if near.any() else flexion[np.argmin(reach)])
+
+
+def _hand_contacts(model, states: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Per state: how many hand bodies (palm, finger and thumb links) touch the hammer, and
+    whether the thumb is one of them."""
+    import mujoco
+
+    def below(root: str) -> set[int]:
+        top = mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_BODY, root)
+        ids = {top}
+        for body in range(top + 1, model.nbody):  # MuJoCo numbers bodies depth first
+            if model.body_parentid[body] in ids:
+                ids.add(body)
+        return ids
+
+    thumb, hand = below("thbase"), below("palm")
+    hammer = mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_BODY, "Object")
+    data = mujoco.MjData(model)
+    spec = mujoco.mjtState.mjSTATE_FULLPHYSICS
+    count, with_thumb = np.zeros(len(states), dtype=int), np.zeros(len(states), dtype=bool)
+    for i, state in enumerate(states):
+        mujoco.mj_setState(model, data, state, spec)
+        mujoco.mj_fwdPosition(model, data)  # kinematics and collision
+        touching = set()
+        for contact in data.contact[: data.ncon]:
+            a, b = model.geom_bodyid[contact.geom1], model.geom_bodyid[contact.geom2]
+            if hammer in (a, b):
+                touching.add(int(b if a == hammer else a))
+        count[i], with_thumb[i] = len(touching & hand), bool(touching & thumb)
+    return count, with_thumb
+
+
 def _alignment(p: dict) -> np.ndarray:
     pen, goal = _pen_orientation(p)
     return np.sum(pen * goal, axis=-1)
@@ -81,6 +132,8 @@ def _probe(task: str, model):
 def stages_of(task: str, probe, states: np.ndarray) -> dict:
     """The task's stage values over one episode's (T, nstate) physics states."""
     read = probe.read(states)
+    if task == "hammer":
+        read["hand_bodies"], read["thumb"] = _hand_contacts(probe.model, states)
     return {name: float(value(read)) for name, (value, _, _) in STAGES[task].items()}
 
 
