@@ -2,7 +2,7 @@
 holds the hammer, written as a new dataset.
 
     python benchmarks/hammer_grasp_demos.py SOURCE.zarr --out DEST.zarr [--episodes 10]
-                                            [--thumb-steps 20] [--reach 0.05]
+                                            [--thumb-steps 15] [--reach 0.05]
 
 The MPC expert lifts the hammer in two ways (benchmarks/adroit_failures.py, docs/adroit.md): the
 palm on the handle with the thumb round it, or the palm about 7 cm away with the fingertips hooked
@@ -40,7 +40,7 @@ def main(argv=None) -> list[int]:
     parser.add_argument("source", type=Path, help="a hammer dataset with full_state")
     parser.add_argument("--out", type=Path, required=True)
     parser.add_argument("--episodes", type=int, default=10, help="episodes to keep")
-    parser.add_argument("--thumb-steps", type=int, default=20)
+    parser.add_argument("--thumb-steps", type=int, default=15)
     parser.add_argument("--reach", type=float, default=0.05, help="closest palm-handle, m")
     args = parser.parse_args(argv)
 
