@@ -68,6 +68,32 @@ def test_grasp_costs_want_the_palm_over_the_object_and_the_hand_open_until_there
     assert _grasp(hand(1.0), near)[0] < _grasp(hand(0.0), near)[0]  # closed at the object
 
 
+def test_hold_radius_counts_the_swing_only_with_the_hand_on_the_handle():
+    from fastdp.envs.adroit_costs import FLEXION_JOINTS, NAIL_OUT, hammer_cost
+
+    def state(palm_to_handle: float, head_to_nail: float) -> dict:
+        handle = np.array([[0.0, -0.2, 0.1]])
+        return {
+            "S_grasp": handle + [[0.0, 0.0, palm_to_handle]],
+            "Object": handle,
+            "tool": np.array([[0.3, 0.0, 0.2]]) + [[head_to_nail, 0.0, 0.0]],
+            "S_target": np.array([[0.3, 0.0, 0.2]]),
+            "nail_goal": np.array([[0.3, 0.0, 0.2 - NAIL_OUT]]),
+            "qvel": np.zeros((1, 3)),
+            **{j: np.array([0.5]) for j in FLEXION_JOINTS},
+        }
+
+    hooked_near, hooked_far = state(0.07, 0.05), state(0.07, 0.3)
+    held_near, held_far = state(0.02, 0.05), state(0.02, 0.3)
+    # the default cost pays for the head coming to the nail however the hammer moves
+    assert hammer_cost(hooked_near)[0] < hammer_cost(hooked_far)[0]
+    # with hold_radius, only with the palm on the handle
+    assert hammer_cost(hooked_near, 0.05)[0] == hammer_cost(hooked_far, 0.05)[0]
+    assert hammer_cost(held_near, 0.05)[0] < hammer_cost(held_far, 0.05)[0]
+    assert hammer_cost(held_near, 0.05)[0] < hammer_cost(hooked_near, 0.05)[0]
+    np.testing.assert_allclose(hammer_cost(held_far, 0.05), hammer_cost(held_far))
+
+
 @pytest.mark.parametrize("temperature", [0.1, 0.0])  # MPPI and best-of
 def test_planner_drives_a_slide_to_its_optimum(temperature):
     planner, model, data = slide_planner(temperature=temperature)
@@ -115,6 +141,7 @@ def test_same_seed_same_actions_other_seed_others():
         ({"noise_std": "-1"}, "noise_std must be in (0, 2]"),
         ({"temperature": "-0.5"}, "temperature must be >= 0"),
         ({"smoothness": "-1"}, "smoothness must be >= 0"),
+        ({"hold_radius": "2"}, "hold_radius must be in [0, 1] m"),
         ({"horizon": "ten"}, "horizon must be an integer, got 'ten'"),
         ({"sampels": "8"}, "unknown expert setting 'sampels'"),
     ],
@@ -217,6 +244,7 @@ def test_collect_adroit_door_writes_a_dataset(tmp_path, monkeypatch, capsys, doo
         (["adroit/door", "--expert-config", "horizon"], "--expert-config takes KEY=VALUE"),
         (["adroit/dor"], "unknown task 'adroit/dor'"),
         (["metaworld/assembly", "--expert-config", "samples=8"], "takes no expert settings"),
+        (["adroit/door", "--expert-config", "hold_radius=0.05"], "applies to hammer only"),
     ],
 )
 def test_collect_bad_input_one_line_exit_2(tmp_path, monkeypatch, capsys, extra, message):

@@ -8,6 +8,7 @@ weighted as `TERMINAL_WEIGHT` steps). Success thresholds are the envs' own.
 
 from __future__ import annotations
 
+import functools
 from collections.abc import Callable
 
 import numpy as np
@@ -120,16 +121,29 @@ def relocate_success(p: dict[str, np.ndarray]) -> np.ndarray:
     return _dist(p["Object"], p["target"]) < 0.1
 
 
-def hammer_cost(p: dict[str, np.ndarray]) -> np.ndarray:
-    """Palm to the handle (from above), hammer lifted, head to the nail, nail driven in."""
+def hammer_cost(p: dict[str, np.ndarray], hold_radius: float = 0.0) -> np.ndarray:
+    """Palm to the handle (from above), hammer lifted, head to the nail, nail driven in.
+
+    With `hold_radius` > 0 the head and nail terms count only while the palm is within it of
+    the handle (further away they are held at their worst: the head 0.5 m from the nail, the
+    nail where it starts), so moving the hammer without the hand on it, fingertips hooked from
+    7 cm away, earns nothing."""
     reach = _dist(p["S_grasp"], p["Object"])
     approach = _reach_from_above(p["S_grasp"], p["Object"])
     grasp = _grasp(p, reach)
     head = _dist(p["tool"], p["S_target"])
     nail = _dist(p["S_target"], p["nail_goal"])
+    if hold_radius > 0:
+        off = reach >= hold_radius
+        head = np.where(off, HEAD_FAR, head)
+        nail = np.where(off, np.maximum(nail, NAIL_OUT), nail)
     lifted = np.clip(0.1 - p["Object"][..., 2], 0.0, None)
     velocity = 1e-4 * np.sum(p["qvel"] ** 2, axis=-1)
     return approach + 0.5 * grasp + 0.5 * lifted + head + 10.0 * nail + velocity
+
+
+HEAD_FAR = 0.5  # m, head-nail distance counted while the hammer is not held (hold_radius)
+NAIL_OUT = 0.09  # m, the nail's distance from its goal before it is struck (the reset's ~0.091)
 
 
 def hammer_success(p: dict[str, np.ndarray]) -> np.ndarray:
@@ -197,10 +211,17 @@ def trajectory_cost(running: np.ndarray) -> np.ndarray:
     return running @ weights / weights.sum()
 
 
-def task_cost(task: str, model) -> tuple[Callable[[np.ndarray], np.ndarray], Probe, Callable]:
-    """(cost over rollout states (K, H, S) -> (K,), its Probe, success over probed values)."""
+def task_cost(
+    task: str, model, hold_radius: float = 0.0
+) -> tuple[Callable[[np.ndarray], np.ndarray], Probe, Callable]:
+    """(cost over rollout states (K, H, S) -> (K,), its Probe, success over probed values);
+    `hold_radius`: the expert setting of that name (hammer only, see `hammer_cost`)."""
     names, running, success = TASK_COSTS[task]
     probe = Probe(model, **names)
+    if hold_radius > 0:
+        if task != "hammer":
+            raise ValueError(f"hold_radius applies to hammer's cost only, not to {task}'s")
+        running = functools.partial(hammer_cost, hold_radius=hold_radius)
 
     def cost(states: np.ndarray) -> np.ndarray:
         return trajectory_cost(running(probe.read(states)))

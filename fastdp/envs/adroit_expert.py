@@ -16,6 +16,7 @@ import numpy as np
 from fastdp.envs.adroit import AdroitTaskEnv, adroit_task
 from fastdp.envs.adroit_costs import task_cost
 from fastdp.envs.mpc import MPCConfig, MPCPlanner
+from fastdp.errors import FastDPError
 
 EXPERT_NAME = "AdroitMPCExpert"
 
@@ -33,7 +34,11 @@ DEFAULT_CONFIGS: dict[str, MPCConfig] = {
 
 def expert_config(task_name: str, overrides: dict[str, object] | None = None) -> MPCConfig:
     """The task's default MPCConfig with `overrides` applied (FastDPError for bad values)."""
-    return DEFAULT_CONFIGS[adroit_task(task_name).name].with_overrides(overrides)
+    name = adroit_task(task_name).name
+    config = DEFAULT_CONFIGS[name].with_overrides(overrides)
+    if config.hold_radius > 0 and name != "hammer":
+        raise FastDPError(f"expert setting hold_radius applies to hammer only, not to {name}")
+    return config
 
 
 class AdroitMPCExpert:
@@ -47,7 +52,9 @@ class AdroitMPCExpert:
         self.env = AdroitTaskEnv(self.task, max_episode_steps=self.task.max_episode_steps)
         self.env.reset(seed=0)
         sim = self.env.unwrapped
-        cost, self.probe, self.success_fn = task_cost(self.task.name, sim.model)
+        cost, self.probe, self.success_fn = task_cost(
+            self.task.name, sim.model, self.config.hold_radius
+        )
         self.planner = MPCPlanner(
             sim.model, sim.act_mean, sim.act_rng, sim.frame_skip, cost, self.config
         )

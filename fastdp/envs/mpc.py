@@ -51,6 +51,9 @@ class MPCConfig:
     # cost weight of the mean squared change of the action per env step along a plan, from the
     # last executed action on (0: off); smoother demonstrations, at some cost in reactivity
     smoothness: float = 0.0
+    # hammer: the head-to-nail and nail terms of the cost count only while the palm is within
+    # this distance (m) of the handle, so the plan grasps before it swings (0: always counted)
+    hold_radius: float = 0.0
 
     def validated(self) -> MPCConfig:
         """This config, or FastDPError naming the first impossible value."""
@@ -77,6 +80,8 @@ class MPCConfig:
             raise FastDPError(f"expert temperature must be >= 0, got {self.temperature}")
         if not (0.0 <= self.smoothness < float("inf")):
             raise FastDPError(f"expert smoothness must be >= 0, got {self.smoothness}")
+        if not (0.0 <= self.hold_radius <= 1.0):
+            raise FastDPError(f"expert hold_radius must be in [0, 1] m, got {self.hold_radius}")
         return self
 
     def with_overrides(self, overrides: dict[str, object] | None) -> MPCConfig:
