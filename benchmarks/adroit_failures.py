@@ -33,7 +33,7 @@ from pathlib import Path
 
 import numpy as np
 
-from fastdp.envs.adroit_costs import FLEXION_JOINTS, _dist, _pen_orientation
+from fastdp.envs.adroit_costs import GRASP_RADIUS, _dist, _pen_orientation, finger_bend
 from fastdp.envs.mpc import physics_state
 
 # stage: (its value over one episode, from the probe's (T, ...) readings; threshold; reached when
@@ -79,11 +79,11 @@ def _held_hammer(p: dict) -> np.ndarray:
 
 
 def _flexion_near(p: dict) -> float:
-    """Median finger flexion while the palm is within 7 cm of the hammer (at the closest step if
-    it never is)."""
-    flexion = np.mean(np.clip(np.stack([p[j] for j in FLEXION_JOINTS], axis=-1), 0.0, 1.0), -1)
+    """Median finger bend while the palm is within the grasp cost's radius (7 cm) of the hammer
+    (at the closest step if it never is)."""
+    flexion = finger_bend(p)
     reach = _dist(p["S_grasp"], p["Object"])
-    near = reach < 0.07
+    near = reach < GRASP_RADIUS
     return float(np.median(flexion[near]) if near.any() else flexion[np.argmin(reach)])
 
 
@@ -92,15 +92,9 @@ def _hand_contacts(model, states: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     whether the thumb is one of them."""
     import mujoco
 
-    def below(root: str) -> set[int]:
-        top = mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_BODY, root)
-        ids = {top}
-        for body in range(top + 1, model.nbody):  # MuJoCo numbers bodies depth first
-            if model.body_parentid[body] in ids:
-                ids.add(body)
-        return ids
+    from fastdp.envs.cloud_labels import subtree_bodies
 
-    thumb, hand = below("thbase"), below("palm")
+    thumb, hand = (set(subtree_bodies(model, root).tolist()) for root in ("thbase", "palm"))
     hammer = mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_BODY, "Object")
     data = mujoco.MjData(model)
     spec = mujoco.mjtState.mjSTATE_FULLPHYSICS

@@ -86,13 +86,22 @@ def door_success(p: dict[str, np.ndarray]) -> np.ndarray:
 FLEXION_JOINTS = ("FFJ2", "FFJ1", "MFJ2", "MFJ1", "RFJ2", "RFJ1", "LFJ2", "LFJ1", "THJ1")
 
 
-def _grasp(p: dict[str, np.ndarray], reach: np.ndarray) -> np.ndarray:
-    """Fingers open while the palm is further than 7 cm from the object, closed within: how
-    open the hand is near it plus, at 0.3, how bent it is away from it (0: straight, 1: bent
-    by 1 rad). A hand that closes on the way pushes the object instead of grasping it."""
+GRASP_RADIUS = 0.07  # m, palm-object distance within which the grasp term wants the hand closed
+
+
+def finger_bend(p: dict[str, np.ndarray]) -> np.ndarray:
+    """How bent the hand is: the mean flexion of the fingers and thumb, each clipped to 1 rad
+    (0: straight, 1: bent by 1 rad or more)."""
     flexion = np.stack([p[j] for j in FLEXION_JOINTS], axis=-1)
-    bent = np.mean(np.clip(flexion, 0.0, 1.0), axis=-1)
-    return np.where(reach < 0.07, 1.0 - bent, 0.3 * bent)
+    return np.mean(np.clip(flexion, 0.0, 1.0), axis=-1)
+
+
+def _grasp(p: dict[str, np.ndarray], reach: np.ndarray) -> np.ndarray:
+    """Fingers open while the palm is further than GRASP_RADIUS (7 cm) from the object, closed
+    within: how open the hand is near it plus, at 0.3, how bent it is away from it. A hand that
+    closes on the way pushes the object instead of grasping it."""
+    bent = finger_bend(p)
+    return np.where(reach < GRASP_RADIUS, 1.0 - bent, 0.3 * bent)
 
 
 def _reach_from_above(palm: np.ndarray, obj: np.ndarray, hover: float = 0.05) -> np.ndarray:
@@ -121,6 +130,10 @@ def relocate_success(p: dict[str, np.ndarray]) -> np.ndarray:
     return _dist(p["Object"], p["target"]) < 0.1
 
 
+HEAD_FAR = 0.5  # m, head-nail distance counted while the hammer is not held (hold_radius)
+NAIL_OUT = 0.09  # m, the nail's distance from its goal before it is struck (the reset's ~0.091)
+
+
 def hammer_cost(p: dict[str, np.ndarray], hold_radius: float = 0.0) -> np.ndarray:
     """Palm to the handle (from above), hammer lifted, head to the nail, nail driven in.
 
@@ -140,10 +153,6 @@ def hammer_cost(p: dict[str, np.ndarray], hold_radius: float = 0.0) -> np.ndarra
     lifted = np.clip(0.1 - p["Object"][..., 2], 0.0, None)
     velocity = 1e-4 * np.sum(p["qvel"] ** 2, axis=-1)
     return approach + 0.5 * grasp + 0.5 * lifted + head + 10.0 * nail + velocity
-
-
-HEAD_FAR = 0.5  # m, head-nail distance counted while the hammer is not held (hold_radius)
-NAIL_OUT = 0.09  # m, the nail's distance from its goal before it is struck (the reset's ~0.091)
 
 
 def hammer_success(p: dict[str, np.ndarray]) -> np.ndarray:
