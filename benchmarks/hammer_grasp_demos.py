@@ -17,11 +17,13 @@ collected dataset of N episodes.
 from __future__ import annotations
 
 import argparse
+import sys
 from pathlib import Path
 
 from adroit_failures import demo_stages
 
 from fastdp.data import ReplayBuffer
+from fastdp.errors import FastDPError
 
 EPISODE_LISTS = ("episode_seeds", "episode_attempts", "episode_success")
 
@@ -73,4 +75,8 @@ def main(argv=None) -> list[int]:
 
 
 if __name__ == "__main__":
-    main()
+    try:
+        main()
+    except FastDPError as error:  # a wrong path, a dataset without full_state, an existing --out
+        print(f"error: {error}", file=sys.stderr)
+        sys.exit(2)
