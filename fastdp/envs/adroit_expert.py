@@ -23,11 +23,15 @@ EXPERT_NAME = "AdroitMPCExpert"
 # Per-task defaults, each tuned on a few seeded episodes (docs/adroit.md,
 # benchmarks/adroit_expert.py): a 0.2 s horizon and wide noise (0.6) found the door's push and the
 # ball's lift that shorter, narrower searches missed; the hammer's grasp-lift-swing needs 0.3 s
-# (16 of 20 seeds against 9 of 20 at 0.2 s); pen keeps its own.
+# (16 of 20 seeds against 9 of 20 at 0.2 s), and counting the swing only with the palm within
+# 5 cm of the handle (hold_radius) makes every demonstration take the handle the same way; with
+# 48 samples that succeeds on 18 of 20 (15 of 20 with 32); pen keeps its own.
 DEFAULT_CONFIGS: dict[str, MPCConfig] = {
     "door": MPCConfig(samples=64, horizon=20, knots=3, noise_std=0.6, replan_every=2),
     "relocate": MPCConfig(samples=32, horizon=20, knots=3, noise_std=0.6, replan_every=2),
-    "hammer": MPCConfig(samples=32, horizon=30, knots=4, noise_std=0.6, replan_every=2),
+    "hammer": MPCConfig(
+        samples=48, horizon=30, knots=4, noise_std=0.6, replan_every=2, hold_radius=0.05
+    ),
     "pen": MPCConfig(samples=24, horizon=10, knots=3, noise_std=0.2, replan_every=1),
 }
 
