@@ -212,6 +212,15 @@ def test_door_expert_same_seed_same_actions(door_env):
     assert not np.array_equal(runs[0], runs[2])
 
 
+def test_hammer_expert_takes_the_handle_by_default_and_zero_turns_it_off():
+    from fastdp.envs.adroit_expert import expert_config
+
+    assert expert_config("adroit/hammer").hold_radius == 0.05
+    assert expert_config("adroit/hammer", {"hold_radius": "0"}).hold_radius == 0.0
+    for task in ("adroit/door", "adroit/pen", "adroit/relocate"):
+        assert expert_config(task).hold_radius == 0.0
+
+
 def test_collect_adroit_door_writes_a_dataset(tmp_path, monkeypatch, capsys, door_env):
     from fastdp.data import ReplayBuffer
 
