@@ -293,6 +293,23 @@ def test_dry_run_lists_the_jobs(tmp_path, monkeypatch, capsys):
     assert not (tmp_path / "b").exists()
 
 
+def test_only_selects_runs_and_the_collections_they_need(tmp_path, monkeypatch, capsys):
+    from fastdp.bench.runner import select_runs
+
+    spec = load_spec(None, "paper-metaworld", [])
+    jobs = select_runs(plan(spec, tmp_path), ["assembly__fastdp__s1"])
+    assert [j.key for j in jobs][:2] == ["collect:metaworld/assembly", "train:assembly__fastdp__s1"]
+    assert len(jobs) == 2 + 12 and all("assembly__fastdp__s1" in j.key for j in jobs[1:])
+    assert len(select_runs(plan(spec, tmp_path), ["*unet*"])) == 3 + 3 * 13
+    code, out, _ = run_cli(monkeypatch, capsys, "bench", "--preset", "paper-metaworld", "--out",
+                           tmp_path / "b", "--dry-run", "--only", "*__s1")  # fmt: skip
+    assert code == 0 and "39 cells" in out and "assembly__fastdp__s0" not in out
+    code, _, err = run_cli(monkeypatch, capsys, "bench", "--preset", "paper-metaworld", "--out",
+                           tmp_path / "b", "--only", "assembly__fastdp__s9")  # fmt: skip
+    assert code == 2 and "matches no run" in err and "assembly__fastdp__s1" in err, err
+    assert len(err.strip().splitlines()) == 1 and not (tmp_path / "b").exists()
+
+
 # --------------------------------------------------------------------------- end to end
 
 
@@ -412,6 +429,25 @@ def test_a_run_trained_again_supersedes_the_cells_of_its_lost_checkpoint(bench, 
     assert all("trained again" in c["superseded"] for c in after["superseded"])
     new = [c for c in after["cells"] if c["variant"] == "tiny"]
     assert sorted(c["key"] for c in new) == sorted(c["key"] for c in tiny)
+
+
+def test_only_leaves_a_lost_run_and_its_cells_alone(bench, tmp_path):
+    """--only another run: the run whose checkpoint is gone is neither trained again nor are its
+    cells superseded, so a lost run's measured cells can be kept."""
+    import shutil
+
+    spec_path, out, _data = bench
+    moved = tmp_path / "out"
+    shutil.copytree(out, moved)
+    shutil.rmtree(moved / "runs")
+    before = json.loads((moved / "bench.json").read_text())["cells"]
+    lost = next(c for c in before if c["variant"] == "tiny" and c["protocol"] == "final")
+    (moved / "bench.json").write_text(json.dumps({"cells": [c for c in before if c is not lost]}))
+    summary = run_bench(load_spec(spec_path), moved, progress=False, only=["*broken*"])
+    after = json.loads((moved / "bench.json").read_text())
+    assert summary["jobs_run"] == 5  # collect, held-out collect, train (it fails), final, probe
+    assert not after.get("superseded") and not (moved / "runs" / "drawer-close__tiny__s0").exists()
+    assert len(after["cells"]) == len(before) - 1
 
 
 def test_pool_backend_runs_jobs_in_processes(bench):

@@ -95,6 +95,27 @@ def _run_jobs(spec, variant: Variant, task: str, seed: int, data_dir: Path, runs
     return jobs
 
 
+def select_runs(jobs: list[Job], patterns: list[str]) -> list[Job]:
+    """The jobs of the runs whose name (`assembly__fastdp__s1`) matches one of the glob
+    `patterns`, and the collect jobs they need: one part of the matrix, e.g. to keep the cells of
+    a run whose checkpoint was lost instead of training it again, or to split it over machines."""
+    from fnmatch import fnmatch
+
+    from fastdp.errors import FastDPError
+
+    def run_of(job: Job) -> str | None:
+        return Path(job.args["run"]).name if "run" in job.args else None
+
+    names = list(dict.fromkeys(n for n in map(run_of, jobs) if n))
+    chosen = {n for n in names if any(fnmatch(n, p) for p in patterns)}
+    if not chosen:
+        raise FastDPError(f"--only {' '.join(patterns)} matches no run of this bench; its runs: "
+                          f"{', '.join(names)}")  # fmt: skip
+    kept = [job for job in jobs if run_of(job) in chosen]
+    keys = {job.key for job in kept} | {n for job in kept for n in job.needs}
+    return [job for job in jobs if job.key in keys]
+
+
 def _keyed(cell: dict) -> dict:
     return {**cell, "key": bench_store.cell_key(cell)}
 
@@ -211,9 +232,11 @@ def run_bench(
     *,
     commit: bool = False,
     progress: bool = True,
+    only: list[str] | None = None,
     console: Console | None = None,
 ) -> dict:
-    """Run the bench `spec` into `out` on `backend` (None: inline); a summary of what was done."""
+    """Run the bench `spec` into `out` on `backend` (None: inline), or only the runs matching
+    `only` (see select_runs); a summary of what was done."""
     from fastdp.bench.backends import InlineBackend
     from fastdp.progress import ProgressBar, bar_column, count_column, remaining_column
 
@@ -221,6 +244,8 @@ def run_bench(
     console = console or Console()
     matrix = Matrix(spec, Path(out), commit, console)
     jobs = plan(spec, matrix.out)
+    if only:
+        jobs = select_runs(jobs, only)
     cells = [cell for job in jobs for cell in job.cells]
     todo = needed_jobs(jobs, matrix.store)
     if _supersede_untrained(todo, matrix, console):

@@ -36,6 +36,12 @@ def bench_command(
         help="Run each job as a Ray task: --ray starts a local Ray, --ray ADDRESS joins a cluster "
         "(DIR must be on a filesystem every node sees). Needs pip install 'fastdp\\[ray]'.",
     ),
+    only: list[str] = typer.Option(
+        [],
+        "--only",
+        help="Run only the runs matching this glob, e.g. 'assembly__fastdp__s1' or '*unet*' "
+        "(repeatable; --dry-run lists the run names).",
+    ),
     probe: bool = typer.Option(False, "--probe", help="Add the open-loop probe protocol."),
     commit: bool = typer.Option(
         False, "--commit", help="git commit DIR's bench.json, tables.md and plots after each cell."
@@ -43,7 +49,7 @@ def bench_command(
     progress: bool = typer.Option(True, "--progress/--no-progress", help="Show a live bar."),
 ) -> None:
     from fastdp.bench.backends import make_backend
-    from fastdp.bench.runner import needed_jobs, plan, run_bench
+    from fastdp.bench.runner import needed_jobs, plan, run_bench, select_runs
     from fastdp.bench.spec import load_spec
     from fastdp.bench.store import BenchStore
 
@@ -55,6 +61,7 @@ def bench_command(
     console = Console()
     if dry_run:
         jobs = plan(loaded, out)
+        jobs = select_runs(jobs, only) if only else jobs
         todo = {job.key for job in needed_jobs(jobs, BenchStore(out))}
         cells = [c for job in jobs for c in job.cells]
         console.print(f"bench {loaded.name}: {len(cells)} cells, {len(jobs)} jobs "
@@ -64,7 +71,9 @@ def bench_command(
             console.print(f"  {job.key:<60} {len(job.cells):>2} cells  {state}", highlight=False)
         return
     backend = make_backend(workers, None if ray == LOCAL_RAY else ray, ray is not None)
-    summary = run_bench(loaded, out, backend, commit=commit, progress=progress, console=console)
+    summary = run_bench(
+        loaded, out, backend, commit=commit, progress=progress, console=console, only=only
+    )
     console.print(f"wrote {out / 'bench.json'}, {out / 'tables.md'}, {out / 'plots'}; "
                   f"{summary['failed_cells']} failed cells")  # fmt: skip
 
