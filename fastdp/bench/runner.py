@@ -31,8 +31,9 @@ def run_name(task: str, variant: Variant, seed: int) -> str:
     return f"{task.split('/')[-1]}__{variant.name}__s{seed}"
 
 
-def plan(spec: BenchSpec, out: Path) -> list[Job]:
-    """Every job of the bench in the order it should run, each with the cells it produces."""
+def plan(spec: BenchSpec, out: Path, only: list[str] | None = None) -> list[Job]:
+    """Every job of the bench in the order it should run, each with the cells it produces; with
+    `only`, just the runs matching those globs and what they need (see select_runs)."""
     data_dir, runs_dir = out / "data", out / "runs"
     jobs = []
     for task in spec.tasks:
@@ -48,7 +49,7 @@ def plan(spec: BenchSpec, out: Path) -> list[Job]:
         for task in spec.tasks:
             for seed in spec.seeds_of(variant):
                 jobs += _run_jobs(spec, variant, task, seed, data_dir, runs_dir)
-    return jobs
+    return select_runs(jobs, only) if only else jobs
 
 
 def _run_jobs(spec, variant: Variant, task: str, seed: int, data_dir: Path, runs_dir: Path):
@@ -236,16 +237,14 @@ def run_bench(
     console: Console | None = None,
 ) -> dict:
     """Run the bench `spec` into `out` on `backend` (None: inline), or only the runs matching
-    `only` (see select_runs); a summary of what was done."""
+    `only` (see plan); a summary of what was done."""
     from fastdp.bench.backends import InlineBackend
     from fastdp.progress import ProgressBar, bar_column, count_column, remaining_column
 
     backend = backend or InlineBackend()
     console = console or Console()
     matrix = Matrix(spec, Path(out), commit, console)
-    jobs = plan(spec, matrix.out)
-    if only:
-        jobs = select_runs(jobs, only)
+    jobs = plan(spec, matrix.out, only)
     cells = [cell for job in jobs for cell in job.cells]
     todo = needed_jobs(jobs, matrix.store)
     if _supersede_untrained(todo, matrix, console):

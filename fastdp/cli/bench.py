@@ -49,7 +49,7 @@ def bench_command(
     progress: bool = typer.Option(True, "--progress/--no-progress", help="Show a live bar."),
 ) -> None:
     from fastdp.bench.backends import make_backend
-    from fastdp.bench.runner import needed_jobs, plan, run_bench, select_runs
+    from fastdp.bench.runner import needed_jobs, plan, run_bench
     from fastdp.bench.spec import load_spec
     from fastdp.bench.store import BenchStore
 
@@ -60,8 +60,7 @@ def bench_command(
         loaded = dataclasses.replace(loaded, protocols=(*loaded.protocols, "probe"))
     console = Console()
     if dry_run:
-        jobs = plan(loaded, out)
-        jobs = select_runs(jobs, only) if only else jobs
+        jobs = plan(loaded, out, only)
         todo = {job.key for job in needed_jobs(jobs, BenchStore(out))}
         cells = [c for job in jobs for c in job.cells]
         console.print(f"bench {loaded.name}: {len(cells)} cells, {len(jobs)} jobs "
