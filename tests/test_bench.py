@@ -15,6 +15,7 @@ from helpers import run_cli
 
 from fastdp.bench import stats
 from fastdp.bench.cells import top5_cell
+from fastdp.bench.outputs import curve_from_cells
 from fastdp.bench.runner import plan, run_bench
 from fastdp.bench.settings import DEFAULT_START, parse_setting, training_setting
 from fastdp.bench.spec import load_spec, preset_names, spec_from_dict
@@ -96,6 +97,11 @@ def test_top5_pools_the_best_five_evaluations(tmp_path):
     assert cell["success_rate"] == pytest.approx(0.9)
     assert (cell["successes"], cell["episodes"]) == (90, 100)
     assert cell["setting"] == "warm-history-5" and len(cell["evaluations"]) == 7
+    assert len(cell["losses"]) == 21 and cell["losses"][0] == [1, 1.0]
+    # the training curve survives the run directory (runs/ is not committed)
+    curve = curve_from_cells([{**cell, "run": "r"}], "r")
+    assert [r["loss"] for r in curve if "loss" in r] == [1.0] * 21
+    assert [r["success_rate"] for r in curve if "success_rate" in r] == rates
     # Wilson 95% for 90/100 by hand: center (0.9 + z²/200) / (1 + z²/100), half-width
     # z sqrt(0.9 * 0.1 / 100 + z²/40000) / (1 + z²/100)
     z2 = 1.959963984540054**2
@@ -169,6 +175,36 @@ def test_tables_put_the_default_start_beside_the_papers_warm_up():
     # warm-history-5 50 vs cold-5 40 (+10%), the default 80 vs cold-5 40 (+40%)
     assert "| 50 ± 0 (n=1) | 40 ± 0 (n=1) | +10% |" in row5
     assert "| 80 ± 0 (n=1) | +40% |" in row5
+
+
+def test_tables_put_fastdp_and_the_unet_side_by_side():
+    from fastdp.bench.tables import render_tables
+
+    def cell(variant, backbone, seed, setting, outcomes, ms):
+        parsed = parse_setting(setting)
+        return {"task": "metaworld/assembly", "variant": variant, "backbone": backbone,
+                "horizon": 8, "seed": seed, "run": f"{variant}{seed}", "setting": setting,
+                "protocol": "final", "warm": parsed.warm, "steps": parsed.steps,
+                "prior": parsed.prior, "start": parsed.start, "outcomes": outcomes,
+                "episodes": len(outcomes), "successes": sum(outcomes), "eval_seed": 0,
+                "success_rate": sum(outcomes) / len(outcomes), "ci95": [0.0, 1.0],
+                "latency_p50_ms": ms}  # fmt: skip
+
+    cells = [
+        cell("fastdp", "mamba", 0, "cold-10", [1] * 9 + [0], 40.0),
+        cell("fastdp", "mamba", 1, "cold-10", [1] * 7 + [0] * 3, 50.0),
+        cell("unet-small", "unet", 0, "cold-10", [1] * 5 + [0] * 5, 450.0),
+        cell("fastdp", "mamba", 0, "cold-5", [1] * 10, 25.0),  # no UNet cold-5: no row
+    ]
+    section = render_tables(cells).split("## FastDP (Mamba) vs UNet")[1].split("## Every run")[0]
+    rows = [line for line in section.splitlines() if line.startswith("| metaworld/")]
+    # mamba: seeds 0 and 1 (90%, 70%) -> 80 ± 10, 45 ms; unet seed 0: 50%, 450 ms (10x);
+    # paired on seed 0 only: 9 vs 5 of the same 10 episodes, +40%
+    assert rows == [
+        "| metaworld/assembly | fastdp | unet-small | cold-10 | final | 80 ± 10 (n=2) | 45.0 | "
+        "50 ± 0 (n=1) | 450.0 | 10.0× | +40% | 0.12 |"
+    ]
+    assert "## FastDP (Mamba) vs UNet" not in render_tables(cells[:2])
 
 
 def test_setting_grammar_and_training_setting():

@@ -70,16 +70,18 @@ def top5_cell(run: Path) -> dict:
 
     `successes` / `episodes` count the episodes of those five evaluations, so `success_rate` is
     their mean; `ci95` is the Wilson interval of the pooled count (optimistic: the five were
-    picked as the best). `evaluations` lists every evaluation (epoch, success rate).
+    picked as the best). `evaluations` lists every evaluation (epoch, success rate), `losses`
+    every epoch's (epoch, training loss).
     """
     from fastdp.training.loop import protocol_score
     from fastdp.training.run_io import read_metrics
 
     config = json.loads((run / "config.json").read_text())
     per_eval = int(config["train"]["eval_episodes"])
+    records = read_metrics(run / "metrics.jsonl")
     evals = [
         {"epoch": r["epoch"], "success_rate": r["success_rate"]}
-        for r in read_metrics(run / "metrics.jsonl")
+        for r in records
         if r.get("success_rate") is not None
     ]
     if not evals:
@@ -96,6 +98,8 @@ def top5_cell(run: Path) -> dict:
         "ci95": list(wilson_interval(successes, episodes)),
         "latency_p50_ms": None,
         "evaluations": evals,
+        # the training curve travels with bench.json: runs/ is not committed
+        "losses": [[r["epoch"], round(r["loss"], 6)] for r in records if "loss" in r],
         "eval_episodes": per_eval,
         "eval_seed": int(config["train"]["eval_seed"]),
     }

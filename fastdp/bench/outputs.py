@@ -23,8 +23,8 @@ def write_outputs(cells: list[dict], out: Path, console=None) -> None:
     final = [c for c in ok if c["protocol"] == "final"]
     plots = out / "plots"
     plots.mkdir(parents=True, exist_ok=True)
-    runs = {r: read_metrics(out / "runs" / r / "metrics.jsonl") for r in
-            dict.fromkeys(c["run"] for c in ok)}  # fmt: skip
+    runs = {r: read_metrics(out / "runs" / r / "metrics.jsonl") or curve_from_cells(ok, r)
+            for r in dict.fromkeys(c["run"] for c in ok)}  # fmt: skip
     try:
         if final:
             plot_success_vs_steps(final, plots / "success_vs_steps.png",
@@ -36,3 +36,13 @@ def write_outputs(cells: list[dict], out: Path, console=None) -> None:
     except Exception as exc:  # a plot is a convenience; the cells are what matter
         if console is not None:
             console.print(f"[yellow]warning:[/] a plot failed ({type(exc).__name__}: {exc})")
+
+
+def curve_from_cells(cells: list[dict], run: str) -> list[dict]:
+    """A run's training curve from its top5 cell, for a run whose directory is gone (runs/ is
+    not committed; a fresh machine has only bench.json)."""
+    top5 = next((c for c in cells if c["run"] == run and c["protocol"] == "top5"), None)
+    if top5 is None:
+        return []
+    losses = [{"epoch": epoch, "loss": loss} for epoch, loss in top5.get("losses", [])]
+    return losses + list(top5.get("evaluations", []))

@@ -60,7 +60,8 @@ def render_tables(cells: list[dict], name: str = "bench", header: dict | None = 
         "",
         f"Machine: {(header or {}).get('machine', '–')}.",
     ]
-    lines += _runs(ok) + _table4(ok) + _table5(ok) + _table6(ok) + _pairs(ok) + _probe(ok)
+    lines += _runs(ok) + _table4(ok) + _table5(ok) + _table6(ok) + _versus(ok) + _pairs(ok)
+    lines += _probe(ok)
     lines += _failures(cells)
     return "\n".join(lines) + "\n"
 
@@ -143,6 +144,45 @@ def _table6(cells) -> list[str]:
                      f"{_pct(_select(rows, protocol='top5'))} | "
                      f"{_pct(_select(rows, protocol='final'))} |")  # fmt: skip
     return lines
+
+
+# the rows of the FastDP-vs-UNet table, where both backbones have them
+VERSUS_SETTINGS = ("cold-10", "cold-5", DEFAULT_START, "cold-3")
+
+
+def _versus(cells) -> list[str]:
+    """Each Mamba variant against each UNet variant of a task, trained on the same budget:
+    success and latency side by side, paired on the seeds both have."""
+    lines = ["", "## FastDP (Mamba) vs UNet at the same training budget", "",
+             "Each run trains on the same wall-clock budget (Runs above). Δ and p: Mamba minus "
+             "UNet on the same episodes, for the seeds both backbones have.", "",
+             "| task | mamba | unet | setting | protocol | mamba success | p50 ms | unet success |"
+             " p50 ms | unet ms / mamba ms | Δ mamba − unet | McNemar p |",
+             "|---|---|---|---|---|---|---|---|---|---|---|---|"]  # fmt: skip
+    found = False
+    for task in dict.fromkeys(c["task"] for c in cells):
+        rows = _select(cells, task=task, horizon=8)
+        variants = {b: dict.fromkeys(c["variant"] for c in rows if c["backbone"] == b)
+                    for b in ("mamba", "unet")}  # fmt: skip
+        for mamba in variants["mamba"]:
+            for unet in variants["unet"]:
+                for setting in ("top5", *VERSUS_SETTINGS):
+                    protocol = "top5" if setting == "top5" else "final"
+                    match = {"protocol": protocol} if setting == "top5" else {
+                        "protocol": protocol, "setting": setting}  # fmt: skip
+                    a = _select(rows, variant=mamba, **match)
+                    b = _select(rows, variant=unet, **match)
+                    if not a or not b:
+                        continue
+                    found = True
+                    ms_a, ms_b = _ms(a), _ms(b)
+                    ratio = f"{float(ms_b) / float(ms_a):.1f}×" if "–" not in (ms_a, ms_b) else "–"
+                    delta, p = _p(pooled_pair(a, b)) if protocol == "final" else ("–", "–")
+                    label = a[0]["setting"] if setting == "top5" else setting
+                    lines.append(f"| {task} | {mamba} | {unet} | {label} | {protocol} | "
+                                 f"{_pct(a)} | {ms_a} | {_pct(b)} | {ms_b} | {ratio} | "
+                                 f"{delta} | {p} |")  # fmt: skip
+    return lines if found else []
 
 
 def _pairs(cells) -> list[str]:
