@@ -3,6 +3,7 @@ paired comparison of every run's settings, the open-loop probe and the failed ce
 
 from __future__ import annotations
 
+import itertools
 from collections.abc import Iterable
 
 from fastdp.bench import paper
@@ -30,9 +31,14 @@ def _paper(value) -> str:
     return "–" if value is None else f"{value[0]} ± {value[1]}"
 
 
-def _ms(cells: list[dict]) -> str:
+def _mean_ms(cells: list[dict]) -> float | None:
     values = [c["latency_p50_ms"] for c in cells if c.get("latency_p50_ms") is not None]
-    return f"{sum(values) / len(values):.1f}" if values else "–"
+    return sum(values) / len(values) if values else None
+
+
+def _ms(cells: list[dict]) -> str:
+    ms = _mean_ms(cells)
+    return "–" if ms is None else f"{ms:.1f}"
 
 
 def _p(pair: dict | None) -> tuple[str, str]:
@@ -159,30 +165,26 @@ def _versus(cells) -> list[str]:
              "| task | mamba | unet | setting | protocol | mamba success | p50 ms | unet success |"
              " p50 ms | unet ms / mamba ms | Δ mamba − unet | McNemar p |",
              "|---|---|---|---|---|---|---|---|---|---|---|---|"]  # fmt: skip
-    found = False
+    matches = [{"protocol": "top5"}] + [{"protocol": "final", "setting": s}
+                                        for s in VERSUS_SETTINGS]  # fmt: skip
+    header = len(lines)
     for task in dict.fromkeys(c["task"] for c in cells):
         rows = _select(cells, task=task, horizon=8)
         variants = {b: dict.fromkeys(c["variant"] for c in rows if c["backbone"] == b)
                     for b in ("mamba", "unet")}  # fmt: skip
-        for mamba in variants["mamba"]:
-            for unet in variants["unet"]:
-                for setting in ("top5", *VERSUS_SETTINGS):
-                    protocol = "top5" if setting == "top5" else "final"
-                    match = {"protocol": protocol} if setting == "top5" else {
-                        "protocol": protocol, "setting": setting}  # fmt: skip
-                    a = _select(rows, variant=mamba, **match)
-                    b = _select(rows, variant=unet, **match)
-                    if not a or not b:
-                        continue
-                    found = True
-                    ms_a, ms_b = _ms(a), _ms(b)
-                    ratio = f"{float(ms_b) / float(ms_a):.1f}×" if "–" not in (ms_a, ms_b) else "–"
-                    delta, p = _p(pooled_pair(a, b)) if protocol == "final" else ("–", "–")
-                    label = a[0]["setting"] if setting == "top5" else setting
-                    lines.append(f"| {task} | {mamba} | {unet} | {label} | {protocol} | "
-                                 f"{_pct(a)} | {ms_a} | {_pct(b)} | {ms_b} | {ratio} | "
-                                 f"{delta} | {p} |")  # fmt: skip
-    return lines if found else []
+        for mamba, unet, match in itertools.product(variants["mamba"], variants["unet"], matches):
+            a = _select(rows, variant=mamba, **match)
+            b = _select(rows, variant=unet, **match)
+            if not a or not b:
+                continue
+            ms_a, ms_b = _mean_ms(a), _mean_ms(b)
+            ratio = "–" if ms_a is None or ms_b is None else f"{ms_b / ms_a:.1f}×"
+            final = match["protocol"] == "final"
+            delta, p = _p(pooled_pair(a, b)) if final else ("–", "–")
+            lines.append(f"| {task} | {mamba} | {unet} | {a[0]['setting']} | "
+                         f"{match['protocol']} | {_pct(a)} | {_ms(a)} | {_pct(b)} | {_ms(b)} | "
+                         f"{ratio} | {delta} | {p} |")  # fmt: skip
+    return lines if len(lines) > header else []
 
 
 def _pairs(cells) -> list[str]:
