@@ -43,6 +43,7 @@ from fastdp.data.normalizer import LimitsNormalizer
 from fastdp.deploy import OnnxPolicy
 from fastdp.export import example_inputs, export_policy
 from fastdp.policy import FastDPPolicy, PolicyConfig
+from fastdp.policy.cost import macs_per_chunk
 from fastdp.policy.unet import UNET_DOWN_DIMS, UNET_SMALL_DOWN_DIMS
 
 
@@ -110,18 +111,6 @@ def matmul_rate(m: int, k: int, n: int, seconds: float = 1.0) -> float:
     return flops / best / 1e9
 
 
-def macs_per_chunk(policy: FastDPPolicy, inputs: dict, warm: bool) -> int:
-    """Multiply-accumulates of one predict_action call (FlopCounterMode FLOPs / 2)."""
-    from torch.utils.flop_counter import FlopCounterMode
-
-    obs = {k: inputs[k] for k in ("point_cloud", "agent_pos")}
-    with FlopCounterMode(display=False) as counter:
-        policy.predict_action(
-            obs, warm_start=inputs["prior"] if warm else None, noise=inputs["noise"]
-        )
-    return counter.get_total_flops() // 2
-
-
 def measure_rates(rates: dict[str, float] | None = None) -> dict[str, float]:
     """The matmul rates (GFLOP/s), the best of this measurement and `rates`: the machine's speed,
     which a 1 s measurement misses when another job holds the core for all of it."""
@@ -150,7 +139,7 @@ def run_case(case: Case, args, workdir: Path) -> dict:
     obs_t = {k: inputs[k] for k in ("point_cloud", "agent_pos")}
     prior_t = inputs["prior"] if case.warm else None
     row: dict = {"case": case.name, "params_M": sum(p.numel() for p in policy.parameters()) / 1e6}
-    row["macs_M"] = macs_per_chunk(policy, inputs, case.warm) / 1e6
+    row["macs_M"] = macs_per_chunk(policy, warm=case.warm)["total"] / 1e6
 
     def eager():
         return policy.predict_action(obs_t, warm_start=prior_t, noise=inputs["noise"])
