@@ -135,6 +135,37 @@ def test_same_seed_bit_identical_any_workers_and_resume(tmp_path, monkeypatch, c
     )
 
 
+def test_action_noise_perturbs_the_episode_and_records_the_experts_actions(
+    tmp_path, monkeypatch, capsys
+):
+    """DART: the env executes expert action + noise, the dataset holds the expert's own action."""
+    from fastdp.envs import make_expert
+
+    plain, noisy = tmp_path / "plain.zarr", tmp_path / "noisy.zarr"
+    assert run_cli(monkeypatch, capsys, *short(plain, "--episodes", "1", "--seed", "5"))[0] == 0
+    args = short(noisy, "--episodes", "1", "--seed", "5", "--action-noise", "0.3")
+    assert run_cli(monkeypatch, capsys, *args)[0] == 0
+    a, b = arrays(plain), arrays(noisy)
+    np.testing.assert_array_equal(a["full_state"][0], b["full_state"][0])  # the same scene
+    assert not np.allclose(a["full_state"][1:], b["full_state"][1:], atol=1e-3)  # pushed off it
+    expert = make_expert("metaworld/reach")
+    answers = np.stack([expert.act(state) for state in b["full_state"]])
+    np.testing.assert_allclose(b["action"], answers, atol=1e-5)  # the expert's, without noise
+    assert ReplayBuffer.open(noisy).attrs["action_noise"] == 0.3
+    assert ReplayBuffer.open(plain).attrs["action_noise"] == 0.0
+    # the same noise again from the same seed; resuming with another noise is refused
+    again = tmp_path / "again.zarr"
+    args = short(again, "--episodes", "1", "--seed", "5", "--action-noise", "0.3")
+    assert run_cli(monkeypatch, capsys, *args)[0] == 0
+    assert_same(b, arrays(again))
+    args = short(noisy, "--episodes", "2", "--seed", "5", "--resume")
+    code, _, err = run_cli(monkeypatch, capsys, *args)
+    assert code == 2 and "collected with action_noise=0.3" in err
+    code, _, err = run_cli(monkeypatch, capsys, *short(tmp_path / "x.zarr", "--action-noise", "2"))
+    assert code == 2 and "--action-noise must be in [0, 1], got 2.0" in err
+    assert not (tmp_path / "x.zarr").exists()
+
+
 def test_existing_output_unknown_task_and_bad_resume_exit_2(tmp_path, monkeypatch, capsys):
     out = tmp_path / "x.zarr"
     assert run_cli(monkeypatch, capsys, *short(out, "--episodes", "1"))[0] == 0

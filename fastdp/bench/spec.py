@@ -6,7 +6,8 @@
     settings = ["cold-10", "warm-history-5"]
     protocols = ["top5", "final"]     # and "probe" (open loop)
     [data]    episodes, num_points, seed, workers, max_episode_steps, keep_failures,
-              max_attempts, expert_config = {KEY = VALUE} (Adroit's MPC planner, every task)
+              max_attempts, expert_config = {KEY = VALUE} (Adroit's MPC planner, every task),
+              action_noise (DART: noise on the executed actions, see fastdp.sources.collect)
     [budget]  epochs, budget_minutes, max_minutes   # per run (a variant's [train] may override)
     [train]   any TrainConfig field, for every run (eval_every, batch_size, threads, ...)
     [eval]    episodes, episodes_per_setting, seed, workers, threads, max_episode_steps, device
@@ -53,6 +54,7 @@ class DataSpec:
     keep_failures: bool = False
     max_attempts: int | None = None  # default: 3 x episodes (fastdp collect's)
     expert_config: dict = field(default_factory=dict)  # planner settings; {}: each task's own
+    action_noise: float = 0.0  # std of the noise on executed expert actions (DART); 0: none
 
 
 @dataclass(frozen=True)

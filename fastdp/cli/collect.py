@@ -56,6 +56,13 @@ def collect_command(
         help="Planner setting of the Adroit MPC expert, KEY=VALUE, repeatable "
         "(samples, horizon, iterations, knots, noise_std, temperature, replan_every, threads).",
     ),
+    action_noise: float = typer.Option(
+        0.0,
+        "--action-noise",
+        help="DART: execute each expert action plus Gaussian noise of this std (normalized "
+        "action units, 0-1) and record the expert's own action, so the demonstrations show "
+        "corrections [default: 0, no noise].",
+    ),
 ) -> None:
     """Run the task's scripted expert for full episodes and save the successful ones."""
     from fastdp.envs.registry import get_task
@@ -85,6 +92,7 @@ def collect_command(
         max_attempts=max_attempts,
         max_episode_steps=max_episode_steps,
         expert_config=settings or None,
+        action_noise=action_noise,
     )
     console = Console()
     bar = ProgressBar(
