@@ -280,6 +280,10 @@ def _validate(spec: BenchSpec, source: str) -> None:
             expert_settings(task, spec.data.expert_config or None)
         except FastDPError as exc:
             raise FastDPError(f"{source} [data] expert_config, {task}: {exc}") from exc
+    if not 0.0 <= spec.data.action_noise <= 1.0:
+        raise FastDPError(
+            f"{source} [data] action_noise must be in [0, 1], got {spec.data.action_noise}"
+        )
     for name in spec.protocols:
         if name not in PROTOCOLS:
             raise FastDPError(f"{source}: unknown protocol {name!r}; use {', '.join(PROTOCOLS)}")
