@@ -4,12 +4,6 @@ Attempt `a` (0, 1, 2, ...) resets the env with a seed derived from (seed, a) onl
 are committed in index order, so the dataset is bit-identical whatever the number of workers and
 however often the run was interrupted and resumed. Each episode is appended atomically by the
 replay buffer; after it, the provenance attributes record its seed and the next attempt index.
-
-With `action_noise` > 0 the env executes each expert action plus Gaussian noise of that std
-(clipped to the action space) while the dataset records the expert's own action: DART (Laskey et
-al., 2017), so that the demonstrations show the expert correcting small deviations, which an
-imitation policy makes and an uncorrected demonstration never shows. The noise comes from the
-attempt's seed, so a collection stays reproducible.
 """
 
 from __future__ import annotations
@@ -61,7 +55,7 @@ class CollectConfig:
     max_attempts: int | None = None  # default: 3 * episodes
     max_episode_steps: int | None = None  # default: the task's episode length
     expert_config: dict[str, object] | None = None  # planner settings (Adroit's MPC expert)
-    action_noise: float = 0.0  # std of the noise added to executed actions (DART); 0: none
+    action_noise: float = 0.0  # std of the executed actions' noise (fastdp.envs.noise: DART)
 
 
 @dataclass
@@ -105,22 +99,15 @@ class ResumeMismatch(FastDPError):
     """A dataset to resume was collected with other settings (task, camera, expert, ...)."""
 
 
-NOISE_STREAM = 777  # the action noise's generator: default_rng([episode seed, NOISE_STREAM])
-
-
 def attempt_seed(seed: int, attempt: int) -> int:
     """The env seed of attempt `attempt`: a function of (seed, attempt) only."""
     return int(np.random.SeedSequence([int(seed), int(attempt)]).generate_state(1)[0])
 
 
-def run_expert_episode(
-    env, expert, seed: int, image: bool, action_noise: float = 0.0
-) -> tuple[dict[str, np.ndarray], bool]:
+def run_expert_episode(env, expert, seed: int, image: bool) -> tuple[dict[str, np.ndarray], bool]:
     """Run the expert for the env's full episode length (as DP3 does, success or not).
 
-    Returns the episode arrays (T leading) and whether any step succeeded. With action_noise > 0
-    the env executes the expert's action plus N(0, action_noise) noise, clipped to the action
-    space, and the arrays hold the expert's own action (DART).
+    Returns the episode arrays (T leading) and whether any step succeeded.
     """
     obs, info = env.reset(seed=seed)
     if hasattr(expert, "reset"):  # a planning expert draws its noise from the episode's seed
@@ -129,8 +116,6 @@ def run_expert_episode(
     if image:
         steps["img"] = []
     success = False
-    noise = np.random.default_rng([int(seed), NOISE_STREAM])
-    low, high = env.action_space.low, env.action_space.high
     while True:
         action = expert.act(info["full_state"])
         steps["point_cloud"].append(obs["point_cloud"])
@@ -139,11 +124,7 @@ def run_expert_episode(
         steps["action"].append(action)
         if image:
             steps["img"].append(obs["image"])
-        executed = action
-        if action_noise > 0:
-            perturbed = action + noise.normal(0.0, action_noise, np.shape(action))
-            executed = np.clip(perturbed, low, high).astype(np.asarray(action).dtype)
-        obs, _reward, terminated, truncated, info = env.step(executed)
+        obs, _reward, terminated, truncated, info = env.step(action)
         success = success or bool(info["success"])
         if terminated or truncated:
             break
@@ -156,6 +137,7 @@ _WORKER: dict = {}
 
 def _make_worker(config: CollectConfig) -> tuple:
     from fastdp.envs.make import make_env, make_expert
+    from fastdp.envs.noise import ActionNoise
 
     env = make_env(
         config.task,
@@ -164,6 +146,8 @@ def _make_worker(config: CollectConfig) -> tuple:
         image=config.image,
         max_episode_steps=config.max_episode_steps,
     )
+    if config.action_noise > 0:
+        env = ActionNoise(env, config.action_noise)
     return env, make_expert(config.task, config.expert_config)
 
 
@@ -191,11 +175,7 @@ def _init_worker(config: CollectConfig) -> None:
 def _worker_attempt(attempt: int) -> tuple[int, dict[str, np.ndarray], bool]:
     config = _WORKER["config"]
     episode, success = run_expert_episode(
-        _WORKER["env"],
-        _WORKER["expert"],
-        attempt_seed(config.seed, attempt),
-        config.image,
-        config.action_noise,
+        _WORKER["env"], _WORKER["expert"], attempt_seed(config.seed, attempt), config.image
     )
     return attempt, episode, success
 
@@ -248,13 +228,11 @@ def _open_for_resume(config: CollectConfig, expected: dict):
     buffer = ReplayBuffer.open(config.out, mode="a")
     attrs = buffer.attrs
     for key in _RESUME_KEYS:
-        recorded = attrs.get(key)
+        recorded = attrs.get(key, 0.0 if key == "action_noise" else None)  # older: no noise
         if key == "expert_config" and isinstance(recorded, dict):
             from fastdp.envs.mpc import recorded_settings
 
             recorded = recorded_settings(recorded)
-        if key == "action_noise" and recorded is None:
-            recorded = 0.0  # collected before the setting existed: without noise
         if recorded != expected[key]:
             raise ResumeMismatch(
                 f"cannot resume {config.out}: it was collected with {key}={recorded!r}, "
@@ -432,7 +410,7 @@ def _run_serial(config, first_attempt, max_attempts, kept, commit) -> None:
         attempt = first_attempt
         while kept() < config.episodes and attempt < max_attempts:
             episode, success = run_expert_episode(
-                env, expert, attempt_seed(config.seed, attempt), config.image, config.action_noise
+                env, expert, attempt_seed(config.seed, attempt), config.image
             )
             commit(attempt, episode, success)
             attempt += 1

@@ -1,0 +1,36 @@
+"""Noise on the executed actions, for collecting demonstrations that show corrections (DART).
+
+An expert's demonstration never leaves the expert's path, so it never shows how to come back to
+it. `ActionNoise` makes the env execute each action plus Gaussian noise while the collector
+records the action the expert chose: DART (Laskey et al., "DART: Noise Injection for Robust
+Imitation Learning", CoRL 2017). The expert acts from the state it is in, so it keeps correcting
+the noise. The noise of an episode comes from the seed of its reset, so a collection stays
+reproducible.
+"""
+
+from __future__ import annotations
+
+import gymnasium as gym
+import numpy as np
+
+NOISE_STREAM = 777  # the episode's noise generator: default_rng([reset seed, NOISE_STREAM])
+
+
+class ActionNoise(gym.Wrapper):
+    """Execute action + N(0, std) noise, clipped to the action space (std in action units)."""
+
+    def __init__(self, env: gym.Env, std: float) -> None:
+        super().__init__(env)
+        self.std = float(std)
+        self._rng = np.random.default_rng([0, NOISE_STREAM])
+
+    def reset(self, *, seed: int | None = None, options: dict | None = None):
+        if seed is not None:
+            self._rng = np.random.default_rng([int(seed), NOISE_STREAM])
+        return self.env.reset(seed=seed, options=options)
+
+    def step(self, action):
+        action = np.asarray(action)
+        noisy = action + self._rng.normal(0.0, self.std, action.shape)
+        space = self.env.action_space
+        return self.env.step(np.clip(noisy, space.low, space.high).astype(action.dtype))
