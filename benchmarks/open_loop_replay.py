@@ -77,8 +77,12 @@ def main(argv=None) -> dict:
     args = parser.parse_args(argv)
 
     from fastdp.data import ReplayBuffer
+    from fastdp.errors import FastDPError
 
-    buffer = ReplayBuffer.open(args.dataset)
+    try:
+        buffer = ReplayBuffer.open(args.dataset)
+    except FastDPError as exc:
+        raise SystemExit(f"error: {exc}") from None
     attrs = buffer.attrs
     task_id = str(attrs.get("task", ""))
     task = task_id.removeprefix("adroit/")

@@ -292,7 +292,7 @@ def test_expert_config_reaches_collect_and_is_checked_per_task():
 
 def test_action_noise_reaches_collect_and_is_checked():
     text = 'tasks = ["metaworld/reach"]\n[data]\naction_noise = 0.1\n'
-    jobs = [j for j in plan(spec_from_dict(tomllib.loads(text)), Path("/nowhere"))]
+    jobs = plan(spec_from_dict(tomllib.loads(text)), Path("/nowhere"))
     assert jobs[0].kind == "collect" and jobs[0].args["data"]["action_noise"] == 0.1
     with pytest.raises(FastDPError, match=r"action_noise must be in \[0, 1\], got 1.5"):
         spec_from_dict(tomllib.loads(text.replace("0.1", "1.5")))

@@ -7,7 +7,7 @@
     protocols = ["top5", "final"]     # and "probe" (open loop)
     [data]    episodes, num_points, seed, workers, max_episode_steps, keep_failures,
               max_attempts, expert_config = {KEY = VALUE} (Adroit's MPC planner, every task),
-              action_noise (DART: noise on the executed actions, see fastdp.sources.collect)
+              action_noise (DART: noise on the executed actions, see fastdp.envs.noise)
     [budget]  epochs, budget_minutes, max_minutes   # per run (a variant's [train] may override)
     [train]   any TrainConfig field, for every run (eval_every, batch_size, threads, ...)
     [eval]    episodes, episodes_per_setting, seed, workers, threads, max_episode_steps, device
@@ -272,6 +272,7 @@ def _validate(spec: BenchSpec, source: str) -> None:
     """Tasks, settings, protocols, names and every run's configs, before anything is written."""
     from fastdp.envs import get_task
     from fastdp.envs.make import expert_settings
+    from fastdp.envs.noise import check_std
     from fastdp.policy.config import BACKBONES, PolicyConfig
 
     for task in spec.tasks:
@@ -280,10 +281,7 @@ def _validate(spec: BenchSpec, source: str) -> None:
             expert_settings(task, spec.data.expert_config or None)
         except FastDPError as exc:
             raise FastDPError(f"{source} [data] expert_config, {task}: {exc}") from exc
-    if not 0.0 <= spec.data.action_noise <= 1.0:
-        raise FastDPError(
-            f"{source} [data] action_noise must be in [0, 1], got {spec.data.action_noise}"
-        )
+    check_std(spec.data.action_noise, f"{source} [data] action_noise")
     for name in spec.protocols:
         if name not in PROTOCOLS:
             raise FastDPError(f"{source}: unknown protocol {name!r}; use {', '.join(PROTOCOLS)}")

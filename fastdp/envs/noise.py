@@ -13,7 +13,15 @@ from __future__ import annotations
 import gymnasium as gym
 import numpy as np
 
+from fastdp.errors import FastDPError
+
 NOISE_STREAM = 777  # the episode's noise generator: default_rng([reset seed, NOISE_STREAM])
+
+
+def check_std(std: float, name: str) -> None:
+    """FastDPError naming `name` (the flag or spec key) unless 0 <= std <= 1 (action units)."""
+    if not 0.0 <= std <= 1.0:
+        raise FastDPError(f"{name} must be in [0, 1], got {std}")
 
 
 class ActionNoise(gym.Wrapper):

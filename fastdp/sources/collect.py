@@ -20,6 +20,7 @@ from pathlib import Path
 
 import numpy as np
 
+from fastdp.envs.noise import ActionNoise, check_std
 from fastdp.envs.pointcloud import NUM_POINTS, RENDER_SIZE
 from fastdp.errors import FastDPError
 
@@ -137,7 +138,6 @@ _WORKER: dict = {}
 
 def _make_worker(config: CollectConfig) -> tuple:
     from fastdp.envs.make import make_env, make_expert
-    from fastdp.envs.noise import ActionNoise
 
     env = make_env(
         config.task,
@@ -319,8 +319,7 @@ def _check_config(config: CollectConfig, spec) -> int:
         raise FastDPError(f"--workers must be at least 1, got {config.workers}")
     if config.num_points < 1:
         raise FastDPError(f"--num-points must be at least 1, got {config.num_points}")
-    if not 0.0 <= config.action_noise <= 1.0:
-        raise FastDPError(f"--action-noise must be in [0, 1], got {config.action_noise}")
+    check_std(config.action_noise, "--action-noise")
     if config.resume and config.overwrite:
         raise FastDPError("--resume and --overwrite contradict each other; pass one")
     max_attempts = config.max_attempts if config.max_attempts is not None else 3 * config.episodes
