@@ -29,7 +29,7 @@ TINY_SPEC = """
 name = "tiny"
 tasks = ["metaworld/drawer-close"]
 seeds = [0]
-settings = ["cold-2", "warm-history-2", "warm-plan-1"]
+settings = ["cold-2", "warm-history-2", "warm-plan-1", "cold-2/ta1"]
 protocols = ["top5", "final", "probe"]
 [data]
 episodes = 2
@@ -213,6 +213,11 @@ def test_setting_grammar_and_training_setting():
         True, 3, "plan", "0.4", "cold-3")  # fmt: skip
     assert parse_setting("cold-5").control == "cold-10"
     assert not warm.forward and parse_setting("warm-history-5~0.5").forward
+    replan = parse_setting("warm-history-5~0.3/ta2")
+    assert (replan.action_steps, replan.steps, replan.start, replan.forward) == (2, 5, "0.3", True)
+    assert replan.control == "warm-history-5~0.3" and parse_setting("cold-10/ta1").control == (
+        "cold-10")  # fmt: skip
+    assert parse_setting("cold-5").action_steps is None
 
 
 def test_forward_process_start_matches_the_noise_to_the_start_timestep():
@@ -236,6 +241,11 @@ def test_forward_process_start_matches_the_noise_to_the_start_timestep():
 def test_setting_grammar_rejects():
     with pytest.raises(FastDPError, match="unknown setting 'warm-5'"):
         parse_setting("warm-5")
+    with pytest.raises(FastDPError, match="'cold-10/ta0': at least 1 action per chunk"):
+        parse_setting("cold-10/ta0")
+    too_many = 'tasks = ["metaworld/reach"]\nsettings = ["cold-10/ta9"]\n'
+    with pytest.raises(FastDPError, match="'cold-10/ta9': 9 actions per chunk, but the horizon"):
+        spec_from_dict(tomllib.loads(too_many))  # the default T_p is 8
     assert training_setting({"warmup": True, "warmup_steps": 5}) == "warm-history-5"
     from fastdp.policy.config import PolicyConfig
 
@@ -387,7 +397,7 @@ def test_bench_json_has_every_cell_with_the_schema(bench):
     got = sorted((c["setting"], c["protocol"]) for c in ok)
     assert got == sorted([("warm-history-5~0.3", "top5"), ("cold-2", "final"),
                           ("warm-history-2", "final"), ("warm-plan-1", "final"),
-                          ("cold-2", "probe"), ("warm-history-2", "probe"),
+                          ("cold-2/ta1", "final"), ("cold-2", "probe"), ("warm-history-2", "probe"),
                           ("warm-plan-1", "probe")])  # fmt: skip
     for cell in ok:
         assert CELL_FIELDS <= set(cell), CELL_FIELDS - set(cell)
@@ -397,6 +407,9 @@ def test_bench_json_has_every_cell_with_the_schema(bench):
         assert cell["config"]["policy"]["hidden_dim"] == 32
     final = {c["setting"]: c for c in ok if c["protocol"] == "final"}
     assert final["cold-2"]["episodes"] == 2 and final["warm-plan-1"]["episodes"] == 3
+    # /ta1: one action per chunk, so 20 calls per 20-step episode against cold-2's 5
+    assert final["cold-2/ta1"]["action_steps"] == 1 and final["cold-2"]["action_steps"] is None
+    assert final["cold-2/ta1"]["episode_steps"] == final["cold-2"]["episode_steps"] == [20, 20]
     for cell in final.values():
         assert len(cell["outcomes"]) == cell["episodes"] and cell["latency_p50_ms"] > 0
         assert 0 <= cell["ci95"][0] <= cell["ci95"][1] <= 1
@@ -424,6 +437,7 @@ def test_tables_and_plots(bench):
                     "## Every run", "## Open-loop probe"):  # fmt: skip
         assert heading in tables
     assert "| warm-history-2 | " in tables and "vs cold-2" in tables
+    assert "| cold-2/ta1 | " in tables
     for name in ("success_vs_steps.png", "success_vs_latency.png", "training.png"):
         assert (out / "plots" / name).stat().st_size > 1000
 

@@ -330,6 +330,28 @@ def test_eval_cli_cold_steps_sets_the_cold_ddim_steps(tmp_path):
     )
 
 
+def test_eval_cli_action_steps_replans_more_often_torch_and_onnx(tmp_path):
+    from typer.testing import CliRunner
+
+    from fastdp.cli.main import app
+    from fastdp.export import export_run
+
+    ckpt = tiny_checkpoint(tmp_path / "ckpt")
+    export_run(ckpt, tmp_path / "tiny.onnx", verify=False)
+    args = ["--episodes", "2", "--steps", "8", "--action-steps"]
+    for source, out in (([str(ckpt)], "torch"), (["--onnx", str(tmp_path / "tiny.onnx")], "onnx")):
+        done = CliRunner().invoke(app, ["eval", *source, *args, "1", "--out", str(tmp_path / out)])
+        assert done.exit_code == 0, done.output
+        results = json.loads((tmp_path / out / "results.json").read_text())
+        assert results["policy"]["n_action_steps"] == 1
+        assert [e["steps"] for e in results["per_episode"]] == [8, 8]
+        assert results["latency_ms"]["n"] == 13  # 2 x 8 one-action chunks, first 3 calls skipped
+    for bad in ("0", "9"):  # the tiny policy's T_p is 8
+        refused = CliRunner().invoke(app, ["eval", str(ckpt), *args, bad])
+        assert isinstance(refused.exception, FastDPError)
+        assert f"--action-steps must be 1 to T_p=8, not {bad}" in str(refused.exception)
+
+
 def test_eval_cli_warm_start_options(tmp_path):
     from typer.testing import CliRunner
 

@@ -51,6 +51,7 @@ def plot_success_vs_steps(
     the episodes of the group's cells pooled, Wilson 95% CIs as bars."""
     plt = _pyplot()
     cells = [c for c in cells if c.get("start", "matched") == "matched"]
+    cells = [c for c in cells if c.get("action_steps") is None]  # /taK: another axis
     groups = list(dict.fromkeys(group(c) for c in cells))
     fig, axes = plt.subplots(1, max(1, len(groups)), figsize=(5 * max(1, len(groups)), 4),
                              squeeze=False)  # fmt: skip

@@ -85,11 +85,13 @@ def _run_jobs(spec, variant: Variant, task: str, seed: int, data_dir: Path, runs
             jobs.append(Job("final", f"final:{name}:{setting}", args, needs=(f"train:{name}",),
                             cpus=spec.eval.threads + spec.eval.workers - 1, gpus=gpus,
                             cells=(cell,)))  # fmt: skip
-    if "probe" in spec.protocols:
+    # the probe scores one chunk open loop: how many of its actions run (/taK) does not matter
+    probed = [s for s in settings if parse_setting(s).action_steps is None]
+    if "probe" in spec.protocols and probed:
         stubs = tuple(_keyed({**base, "setting": s, "protocol": "probe",
-                              "episodes": spec.probe.windows}) for s in settings)  # fmt: skip
+                              "episodes": spec.probe.windows}) for s in probed)  # fmt: skip
         args = {"run": run, "heldout": str(data_dir / f"{task.split('/')[-1]}-heldout.zarr"),
-                "settings": list(settings), "windows": spec.probe.windows,
+                "settings": probed, "windows": spec.probe.windows,
                 "seed": spec.probe.seed, "device": spec.eval.device}  # fmt: skip
         jobs.append(Job("probe", f"probe:{name}", args, cells=stubs, gpus=gpus,
                         needs=(f"train:{name}", f"heldout:{task}")))  # fmt: skip

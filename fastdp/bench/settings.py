@@ -7,10 +7,12 @@
     warm-<prior>-N~F       from fraction F as a forward-process sample of the prior: the noise
                            std is the one timestep F*100 has, sqrt((1 - abar_k) / abar_k) (SDEdit)
     warm-random-N          control: a prior drawn uniformly in the action range, N steps
+    <any of these>/taK     the same, executing K actions of each chunk instead of the policy's
+                           T_a (e.g. cold-10/ta2: replan every 2 env steps)
 
 Every setting of a run plays the same episodes with the same noise streams, so two settings
 differ only in how each chunk's denoising starts. Each warm-<prior>-N is paired with cold-N,
-each cold-N with cold-10.
+each cold-N with cold-10, and each X/taK with X.
 """
 
 from __future__ import annotations
@@ -23,8 +25,10 @@ import numpy as np
 
 from fastdp.errors import FastDPError
 
-SETTING = re.compile(r"^(?:cold-(\d+)|warm-(history|plan|random)-(\d+)(?:([@~])([0-9.]+))?)$")
-SETTING_HELP = "cold-N or warm-history|plan|random-N[@fraction|~fraction]"
+SETTING = re.compile(
+    r"^(?:cold-(\d+)|warm-(history|plan|random)-(\d+)(?:([@~])([0-9.]+))?)(?:/ta(\d+))?$"
+)
+SETTING_HELP = "cold-N or warm-history|plan|random-N[@fraction|~fraction], then /taK or nothing"
 # how a default PolicyConfig starts its warm chunks: training_setting(PolicyConfig().to_dict())
 DEFAULT_START = "warm-history-5~0.3"
 
@@ -37,10 +41,13 @@ class Setting:
     prior: str = "history"  # history | plan | random
     start: str = "matched"  # or a schedule fraction
     forward: bool = False  # the start is q(x_k | prior): the noise std matched to k
+    action_steps: int | None = None  # actions executed per chunk (None: the policy's T_a)
 
     @property
     def control(self) -> str:
         """The setting this one is paired with in the tables."""
+        if self.action_steps is not None:
+            return self.name.rsplit("/ta", 1)[0]
         return f"cold-{self.steps}" if self.warm else "cold-10"
 
     @property
@@ -54,15 +61,18 @@ def parse_setting(name: str) -> Setting:
     match = SETTING.match(str(name))
     if not match:
         raise FastDPError(f"unknown setting {name!r}: use {SETTING_HELP}")
-    cold_steps, prior, warm_steps, mark, start = match.groups()
+    cold_steps, prior, warm_steps, mark, start, action_steps = match.groups()
     steps = int(cold_steps or warm_steps)
     if steps < 1:
         raise FastDPError(f"setting {name!r}: at least 1 DDIM step")
+    ta = None if action_steps is None else int(action_steps)
+    if ta is not None and ta < 1:
+        raise FastDPError(f"setting {name!r}: at least 1 action per chunk")
     if start is not None and not 0.0 < float(start) <= 1.0:
         raise FastDPError(f"setting {name!r}: the start fraction must be in (0, 1]")
     if cold_steps:
-        return Setting(name, False, steps)
-    return Setting(name, True, steps, prior, start or "matched", mark == "~")
+        return Setting(name, False, steps, action_steps=ta)
+    return Setting(name, True, steps, prior, start or "matched", mark == "~", ta)
 
 
 def setting_fields(cell: dict) -> dict:
@@ -113,11 +123,27 @@ def random_prior(noise: np.ndarray, low, high) -> np.ndarray:
 
 def chunk_policy(policy, setting: Setting, device: str):
     """The runner callable for one setting (the policy rebuilt when the start point changes)."""
+    runner = _chunk_runner(policy, setting, device)
+    if setting.action_steps is not None:
+        check_action_steps(setting, policy.config.horizon)
+        runner.n_action_steps = setting.action_steps  # what the runner's chunk env executes
+    return runner
+
+
+def check_action_steps(setting: Setting, horizon: int) -> None:
+    """FastDPError (one line) when a /taK setting executes more actions than a chunk has."""
+    if setting.action_steps is not None and setting.action_steps > horizon:
+        raise FastDPError(
+            f"setting {setting.name!r}: {setting.action_steps} actions per chunk, but the "
+            f"horizon T_p is {horizon}"
+        )
+
+
+def _chunk_runner(policy, setting: Setting, device: str):
     from fastdp.policy import TorchChunkPolicy
     from fastdp.policy.config import PAPER_WARMUP_STD
 
     cfg = policy.config
-
     std = None if setting.forward else PAPER_WARMUP_STD
     if setting.warm and (setting.start, std) != (cfg.warmup_start, cfg.warmup_std):
         policy = policy.with_warm_start(setting.start, std).to(device)
@@ -126,6 +152,6 @@ def chunk_policy(policy, setting: Setting, device: str):
     runner = TorchChunkPolicy(policy, device=device, warmup=True, warmup_steps=setting.steps)
     if setting.prior == "random":
         low, high = policy.normalizer.stats("action")
-        return RandomPrior(runner, low, high)
+        return RandomPrior(runner, low, high)  # n_action_steps set on it shadows the runner's
     runner.warmup_prior = setting.prior  # the runner builds the prior; the network is unchanged
     return runner

@@ -26,7 +26,7 @@ from dataclasses import dataclass, field
 from importlib import resources
 from pathlib import Path
 
-from fastdp.bench.settings import parse_setting
+from fastdp.bench.settings import check_action_steps, parse_setting
 from fastdp.errors import FastDPError
 
 try:
@@ -302,8 +302,12 @@ def _validate(spec: BenchSpec, source: str) -> None:
         unknown = sorted(set(v.policy) - policy_keys)
         if unknown:
             raise FastDPError(f"{where}: unknown policy key {unknown[0]!r}")
+        horizon = v.policy.get("horizon", PolicyConfig().horizon)
         for setting in spec.settings_of(v):
-            parse_setting(setting)
+            try:
+                check_action_steps(parse_setting(setting), horizon)
+            except FastDPError as exc:
+                raise FastDPError(f"{where}: {exc}") from exc
         for seed in spec.seeds_of(v):
             try:
                 spec.train_config(v, seed)

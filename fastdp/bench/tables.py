@@ -7,7 +7,7 @@ import itertools
 from collections.abc import Iterable
 
 from fastdp.bench import paper
-from fastdp.bench.settings import DEFAULT_START
+from fastdp.bench.settings import DEFAULT_START, Setting, setting_fields
 from fastdp.bench.stats import fewest_steps_within_ci, mean_std, paired, pooled_pair
 
 
@@ -201,7 +201,7 @@ def _pairs(cells) -> list[str]:
         lines += ["| setting | success | 95% CI | Δ vs control | McNemar p | p50 ms |",
                   "|---|---|---|---|---|---|"]  # fmt: skip
         for c in rows:
-            control = by_name.get(c.get("control") or _control(c))
+            control = by_name.get(c.get("control") or Setting(**setting_fields(c)).control)
             pair = paired(c, control) if control is not None and control is not c else None
             delta, p = _p(pair)
             if pair is not None:
@@ -212,10 +212,6 @@ def _pairs(cells) -> list[str]:
                          f"{c['ci95'][0]:.0%}–{c['ci95'][1]:.0%} | {delta} | {p} | "
                          f"{_ms([c])} |")  # fmt: skip
     return lines
-
-
-def _control(cell: dict) -> str:
-    return f"cold-{cell['steps']}" if cell["warm"] else "cold-10"
 
 
 def _probe(cells) -> list[str]:

@@ -86,6 +86,14 @@ def _load_onnx_policy(path: Path, threads: int, warmup, warmup_steps, prior):
     return policy, metadata, metadata.get("task")
 
 
+def _set_action_steps(policy, action_steps: int) -> None:
+    """Execute `action_steps` actions of each chunk (the runner and OnnxPolicy.act read it)."""
+    horizon = int(policy.horizon)
+    if not 1 <= action_steps <= horizon:
+        raise FastDPError(f"--action-steps must be 1 to T_p={horizon}, not {action_steps}")
+    policy.n_action_steps = int(action_steps)
+
+
 def _rollout_recorder(rerun: Path | None, picked, task: str, policy, seed: int, episodes: int):
     """The runner's on_chunk callback that keeps the episodes to record (None: no --rerun)."""
     if rerun is None:
@@ -194,6 +202,12 @@ def eval_command(
         "every chunk is cold: --no-warmup --cold-steps 5 is the setting that did no harm on the "
         "tasks measured (docs/evaluation.md).",
     ),
+    action_steps: int = typer.Option(
+        None,
+        "--action-steps",
+        help="Actions executed from each predicted chunk before the next call (T_a, 1 to T_p; "
+        "default: the policy's, 4). Fewer replan more often: more calls, more reactive.",
+    ),
     workers: int = typer.Option(1, "--workers", help="Parallel env processes."),
     videos: int = typer.Option(0, "--videos", help="Write MP4s of the first K episodes."),
     out: Path = typer.Option(
@@ -238,6 +252,8 @@ def eval_command(
         default_out = Path(path) / "eval"
     else:
         raise FastDPError("give a run or checkpoint directory, or --onnx FILE")
+    if action_steps is not None:
+        _set_action_steps(policy, action_steps)
     task = env or trained_task
     if not task:
         raise FastDPError("the policy does not record its task; pass --env TASK")
