@@ -139,11 +139,13 @@ def test_fewest_steps_within_cold10_ci():
     def cell(name, rate):
         s = parse_setting(name)
         return {"setting": name, "success_rate": rate, "ci95": [rate - 0.1, rate + 0.1],
-                "warm": s.warm, "steps": s.steps, "prior": s.prior, "start": s.start}  # fmt: skip
+                "warm": s.warm, "steps": s.steps, "prior": s.prior, "start": s.start,
+                "action_steps": s.action_steps}  # fmt: skip
 
     cells = [cell("cold-10", 0.9), cell("cold-5", 0.85), cell("cold-3", 0.5),
-             cell("warm-history-5", 0.9), cell("warm-history-3", 0.8)]  # fmt: skip
-    assert stats.fewest_steps_within_ci(cells) == {"cold": 5, "history": 3}
+             cell("warm-history-5", 0.9), cell("warm-history-3", 0.8),
+             cell("cold-3/ta1", 0.9)]  # fmt: skip
+    assert stats.fewest_steps_within_ci(cells) == {"cold": 5, "history": 3}  # /ta1: another T_a
 
 
 def test_tables_put_the_default_start_beside_the_papers_warm_up():

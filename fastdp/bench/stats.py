@@ -68,8 +68,8 @@ def fewest_steps_within_ci(cells: Sequence[dict]) -> dict[str, int | None]:
     low = reference["ci95"][0]
     out: dict[str, int | None] = {}
     for cell in cells:
-        if cell.get("start", "matched") != "matched":
-            continue
+        if cell.get("start", "matched") != "matched" or cell.get("action_steps") is not None:
+            continue  # another start point or another T_a (/taK): not a point of this curve
         family = cell["prior"] if cell["warm"] else "cold"
         out.setdefault(family, None)
         if cell["success_rate"] >= low and (out[family] is None or cell["steps"] < out[family]):
