@@ -4,16 +4,14 @@
         [--out benchmarks/results/warmup] [--workers 2] [--commit]
 
 Every setting of a run plays the same episodes (env seeds SEED..SEED+E-1) with the same noise
-streams, so two settings differ only in how each chunk's denoising starts:
-
-    cold-N                 pure noise, N DDIM steps
-    warm-<prior>-N         from the prior chunk (history | plan), N steps from the matched timestep
-    warm-<prior>-N@F       the same from schedule fraction F (e.g. warm-history-5@0.3)
-    warm-random-N          control: a prior drawn uniformly in the action range, N steps
+streams, so two settings differ only in how each chunk's denoising starts (or, with /taK, how many
+of its actions run): the grammar of `fastdp.bench.settings` — cold-N, warm-<prior>-N[@F|~F] with
+prior history | plan | random, any of them followed by /taK.
 
 Each warm-<prior>-N is compared with cold-N on the same episodes (difference and exact McNemar
-p-value), each cold-N with cold-10. Cells are written to OUT/bench.json after each one (`{"cells":
-[...]}`), with OUT/bench.md (tables) and OUT/bench.png; a rerun skips the cells already there
+p-value), each cold-N with cold-10, each X/taK with X. Cells are written to OUT/bench.json after
+each one (`{"cells": [...]}`), with OUT/bench.md (tables) and OUT/bench.png; a rerun skips the
+cells already there
 (same run, task, setting, episodes and seed), and `--commit` commits OUT after every cell, so a
 long matrix survives an interrupted session. Latency: the policy call alone per chunk (batched over
 workers when --workers > 1), after the first calls. Smoothness: docs/evaluation.md.
