@@ -6,6 +6,7 @@ from __future__ import annotations
 from collections.abc import Callable
 from pathlib import Path
 
+from fastdp.bench.stats import on_steps_curve
 from fastdp.rollout.stats import wilson_interval
 
 FAMILIES = ("cold", "history", "plan", "random")
@@ -50,8 +51,7 @@ def plot_success_vs_steps(
     """One panel per group: success vs DDIM steps per family (cold, warm history/plan/random),
     the episodes of the group's cells pooled, Wilson 95% CIs as bars."""
     plt = _pyplot()
-    cells = [c for c in cells if c.get("start", "matched") == "matched"]
-    cells = [c for c in cells if c.get("action_steps") is None]  # /taK: another axis
+    cells = [c for c in cells if on_steps_curve(c)]
     groups = list(dict.fromkeys(group(c) for c in cells))
     fig, axes = plt.subplots(1, max(1, len(groups)), figsize=(5 * max(1, len(groups)), 4),
                              squeeze=False)  # fmt: skip

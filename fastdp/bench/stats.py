@@ -59,6 +59,12 @@ def pooled_pair(cells: Sequence[dict], controls: Sequence[dict]) -> dict | None:
     return {"delta": (sum(first) - sum(second)) / len(first), "n": len(first), **test}
 
 
+def on_steps_curve(cell: dict) -> bool:
+    """Whether a cell is a point of the success-vs-DDIM-steps curves: the matched start and the
+    policy's own T_a (a schedule-fraction start or a /taK cell is another axis)."""
+    return cell.get("start", "matched") == "matched" and cell.get("action_steps") is None
+
+
 def fewest_steps_within_ci(cells: Sequence[dict]) -> dict[str, int | None]:
     """Per family (cold, history, plan, random): the fewest DDIM steps whose success rate is at
     least the lower end of cold-10's 95% CI (one seed's `final` cells of one run)."""
@@ -68,8 +74,8 @@ def fewest_steps_within_ci(cells: Sequence[dict]) -> dict[str, int | None]:
     low = reference["ci95"][0]
     out: dict[str, int | None] = {}
     for cell in cells:
-        if cell.get("start", "matched") != "matched" or cell.get("action_steps") is not None:
-            continue  # another start point or another T_a (/taK): not a point of this curve
+        if not on_steps_curve(cell):
+            continue
         family = cell["prior"] if cell["warm"] else "cold"
         out.setdefault(family, None)
         if cell["success_rate"] >= low and (out[family] is None or cell["steps"] < out[family]):
