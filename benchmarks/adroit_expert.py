@@ -12,9 +12,12 @@ success, which is what success is scored on (the expert's actions up to that ste
 either way); `--full-length` runs the task's whole length, as `fastdp collect` does. `--workers`
 runs episodes in that many processes, each expert planning on one thread (as `fastdp collect
 --workers` does). Columns: success (episodes whose env success flag was ever true), planning ms
-per env step (median and 90th percentile of `expert.act`), env steps/s of one worker and seconds
-per episode (planning + physics, to first success or the end), action roughness (1 - lag-1
-autocorrelation of the executed actions, `action_roughness.py`). `--stages` also reads, for door,
+per env step (median and 90th percentile of `expert.act`, a restart search left out), env
+steps/s of one worker and seconds per episode (planning, search and physics, to first success
+or the end), action roughness (1 - lag-1
+autocorrelation of the executed actions, `action_roughness.py`) and, with `restarts`, the
+seconds per episode of the private episodes played before it (the JSON has which restart each
+episode played and whether the live episode repeated it). `--stages` also reads, for door,
 hammer and pen, each episode's stages from its physics states (`adroit_failures.STAGES`: e.g.
 hammer's closest palm-handle distance, highest lift, closest head-nail and nail-goal distances)
 and prints how many failed episodes reached each (`adroit_failures.stage_counts`).
@@ -50,6 +53,7 @@ def run_episode(task: str, settings: dict, seed: int, full_length: bool, stages:
         _WORKER[key] = (make_env(task, obs="state"), make_expert(task, settings))
     env, expert = _WORKER[key]
     start, planned = time.perf_counter(), len(expert.plan_seconds)
+    searched = len(expert.search_seconds)
     _, info = env.reset(seed=seed)
     expert.reset(seed)
     done, first, t = False, None, 0
@@ -75,8 +79,22 @@ def run_episode(task: str, settings: dict, seed: int, full_length: bool, stages:
         "roughness": roughness(np.stack(actions)),
         "seconds": time.perf_counter() - start,
         "plan_seconds": expert.plan_seconds[planned:],
+        "search_seconds": float(sum(expert.search_seconds[searched:])),
+        "search_log": list(expert.search_log),
         "expert_config": {k: getattr(config, k) for k in config.__dataclass_fields__},
     }
+
+
+def _played(log: list[dict]) -> int | None:
+    """The restart whose private episode succeeded (0 without restarts), None if none did."""
+    if not log:
+        return 0
+    return log[-1]["restart"] if log[-1]["success_step"] is not None else None
+
+
+def _steps_to(first: int | None) -> int | None:
+    """Env steps played up to and with the first success (`first` is that step's index)."""
+    return None if first is None else first + 1
 
 
 def run_task(
@@ -94,6 +112,7 @@ def run_task(
               f"{r['seconds']:.1f}s", flush=True)  # fmt: skip
     plan_ms = 1e3 * np.concatenate([r["plan_seconds"] for r in results])
     seconds = [r["seconds"] for r in results]
+    logs = [r["search_log"] for r in results]
     return {
         "task": task,
         "episodes": episodes,
@@ -106,6 +125,15 @@ def run_task(
         "env_steps_per_s": sum(r["steps"] for r in results) / sum(seconds),
         "episode_s": float(np.mean(seconds)),
         "action_roughness": float(np.nanmean([r["roughness"] for r in results])),
+        # with restarts: seconds of private episodes per episode, the restart each episode
+        # played (None: none succeeded privately), and whether the live episode's success
+        # step is the one its private search found
+        "search_s": float(np.mean([r["search_seconds"] for r in results])),
+        "restart_played": [_played(log) for log in logs],
+        "search_repeated": [
+            not log or log[-1]["success_step"] == _steps_to(r["first_success_step"])
+            for log, r in zip(logs, results, strict=True)
+        ],
         "expert_config": results[0]["expert_config"],
         "stages": [r["stages"] for r in results],
     }
@@ -133,14 +161,15 @@ def main() -> None:
     print(f"\n{os.cpu_count()} CPUs, load average {os.getloadavg()[0]:.1f} at the end")
     print(
         "| task | episodes | success | planning ms/step (median, p90) | env steps/s | s/episode "
-        "| action roughness |"
+        "| action roughness | search s/episode |"
     )
-    print("|---|---|---|---|---|---|---|")
+    print("|---|---|---|---|---|---|---|---|")
     for r in rows:
         print(
             f"| {r['task']} | {r['episodes']} | {r['successes']}/{r['episodes']} "
             f"({100 * r['success_rate']:.0f}%) | {r['plan_ms_median']:.0f}, {r['plan_ms_p90']:.0f} "
-            f"| {r['env_steps_per_s']:.1f} | {r['episode_s']:.0f} | {r['action_roughness']:.3f} |"
+            f"| {r['env_steps_per_s']:.1f} | {r['episode_s']:.0f} | {r['action_roughness']:.3f} "
+            f"| {r['search_s']:.1f} |"
         )
     for r in rows:
         if r["stages"][0] is None:

@@ -142,6 +142,7 @@ def test_same_seed_same_actions_other_seed_others():
         ({"temperature": "-0.5"}, "temperature must be >= 0"),
         ({"smoothness": "-1"}, "smoothness must be >= 0"),
         ({"hold_radius": "2"}, "hold_radius must be in [0, 1] m"),
+        ({"restarts": "-1"}, "restarts must be 0 to 20, got -1"),
         ({"horizon": "ten"}, "horizon must be an integer, got 'ten'"),
         ({"sampels": "8"}, "unknown expert setting 'sampels'"),
     ],
@@ -219,6 +220,43 @@ def test_hammer_expert_takes_the_handle_by_default_and_zero_turns_it_off():
     assert expert_config("adroit/hammer", {"hold_radius": "0"}).hold_radius == 0.0
     for task in ("adroit/door", "adroit/pen", "adroit/relocate"):
         assert expert_config(task).hold_radius == 0.0
+
+
+def _first_success(env, expert, seed: int) -> int | None:
+    """Env steps up to and with the first success of the expert's episode, or None."""
+    _, info = env.reset(seed=seed)
+    expert.reset(seed)
+    for step in range(1, 101):
+        _, _, _, _, info = env.step(expert.act(info["full_state"]))
+        if info["success"]:
+            return step
+    return None
+
+
+def test_pen_expert_restarts_play_a_stream_that_succeeded_privately():
+    """Env seed 2613022947 (collect's attempt 3 at seed 0) with a test-sized planner: its first
+    noise stream loses the pen, its second turns it to the goal in 21 steps."""
+    from fastdp.envs.adroit_expert import expert_config
+    from fastdp.envs.make import make_env, make_expert
+
+    pytest.importorskip("gymnasium_robotics", reason="the adroit extra is not installed")
+    assert expert_config("adroit/pen").restarts == 8  # pen's default; the others play stream 0
+    assert [expert_config(f"adroit/{t}").restarts for t in ("door", "hammer", "relocate")] == [
+        0
+    ] * 3
+    env = make_env("adroit/pen", num_points=64)  # a point-cloud env, as collect records in
+    tiny, seed = {"samples": 8, "horizon": 6, "knots": 2}, 2613022947
+    plain = make_expert("adroit/pen", {**tiny, "restarts": 0})
+    assert _first_success(env, plain, seed) is None and plain.search_log == []
+    expert = make_expert("adroit/pen", {**tiny, "restarts": 3})
+    first = _first_success(env, expert, seed)
+    assert expert.search_log == [
+        {"restart": 0, "success_step": None},  # the stream the plain expert played
+        {"restart": 1, "success_step": first},  # the live episode repeats it step for step
+    ]
+    assert first is not None and len(expert.search_seconds) == 1
+    for each in (plain, expert, env):
+        each.close()
 
 
 def test_collect_adroit_door_writes_a_dataset(tmp_path, monkeypatch, capsys, door_env):

@@ -20,6 +20,7 @@ import numpy as np
 from fastdp.errors import FastDPError
 
 MAX_THREADS = 2  # rollouts share the machine with rendering and other jobs
+MAX_RESTARTS = 20  # each restart can cost a whole episode of planning
 
 
 def physics_state(model, data) -> np.ndarray:
@@ -54,6 +55,10 @@ class MPCConfig:
     # hammer: the head-to-nail and nail terms of the cost count only while the palm is within
     # this distance (m) of the handle, so the plan grasps before it swings (0: always counted)
     hold_radius: float = 0.0
+    # the expert, not the planner: before an episode, try up to this many other noise streams
+    # in a private copy of the episode when the first one fails, and play the first that succeeds
+    # (0: play the first stream, as before this knob existed; AdroitMPCExpert)
+    restarts: int = 0
 
     def validated(self) -> MPCConfig:
         """This config, or FastDPError naming the first impossible value."""
@@ -61,6 +66,8 @@ class MPCConfig:
         for name in positive:
             if getattr(self, name) < 1:
                 raise FastDPError(f"expert {name} must be at least 1, got {getattr(self, name)}")
+        if not (0 <= self.restarts <= MAX_RESTARTS):
+            raise FastDPError(f"expert restarts must be 0 to {MAX_RESTARTS}, got {self.restarts}")
         if self.samples < 2:
             raise FastDPError(f"expert samples must be at least 2, got {self.samples}")
         if self.knots > self.horizon:
