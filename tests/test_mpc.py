@@ -301,6 +301,16 @@ def test_collect_bad_input_one_line_exit_2(tmp_path, monkeypatch, capsys, extra,
     assert not out.exists()
 
 
+def test_collect_help_names_every_expert_setting(monkeypatch, capsys):
+    import dataclasses
+
+    monkeypatch.setenv("COLUMNS", "200")  # no setting name cut by the help's line wrapping
+    code, out, _ = run_cli(monkeypatch, capsys, "collect", "--help")
+    assert code == 0
+    for field in dataclasses.fields(MPCConfig):
+        assert field.name in out
+
+
 def test_tasks_names_the_adroit_expert(monkeypatch, capsys):
     code, stdout, _ = run_cli(monkeypatch, capsys, "tasks", "--suite", "adroit")
     assert code == 0 and stdout.count("AdroitMPCExpert") == 4

@@ -54,7 +54,8 @@ def collect_command(
         None,
         "--expert-config",
         help="Planner setting of the Adroit MPC expert, KEY=VALUE, repeatable "
-        "(samples, horizon, iterations, knots, noise_std, temperature, replan_every, threads).",
+        "(samples, horizon, iterations, knots, noise_std, temperature, replan_every, threads, "
+        "smoothness, restarts, hold_radius; docs/adroit.md).",
     ),
     action_noise: float = typer.Option(
         0.0,
