@@ -6,7 +6,7 @@ from __future__ import annotations
 from collections.abc import Callable
 from pathlib import Path
 
-from fastdp.bench.stats import on_steps_curve
+from fastdp.bench.stats import family, on_steps_curve
 from fastdp.rollout.stats import wilson_interval
 
 FAMILIES = ("cold", "history", "plan", "random")
@@ -57,10 +57,10 @@ def plot_success_vs_steps(
                              squeeze=False)  # fmt: skip
     for ax, name in zip(axes[0], groups, strict=False):
         rows = [c for c in cells if group(c) == name]
-        for family in FAMILIES:
+        for line in FAMILIES:
             by_steps: dict[int, list[dict]] = {}
             for c in rows:
-                if (c["prior"] if c["warm"] else "cold") == family:
+                if family(c) == line:
                     by_steps.setdefault(c["steps"], []).append(c)
             if not by_steps:
                 continue
@@ -71,7 +71,7 @@ def plot_success_vs_steps(
                 [max(0.0, r - lo) for r, lo, _ in stats],
                 [max(0.0, hi - r) for r, _, hi in stats],
             ]
-            label = family if family == "cold" else f"warm {family}"
+            label = line if line == "cold" else f"warm {line}"
             ax.errorbar(x, y, yerr=err, marker="o", capsize=3, label=label)
         _success_panel(ax, title(name), "DDIM steps per chunk", "success rate (95% Wilson CI)")
     _save(plt, fig, path)

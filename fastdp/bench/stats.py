@@ -65,6 +65,11 @@ def on_steps_curve(cell: dict) -> bool:
     return cell.get("start", "matched") == "matched" and cell.get("action_steps") is None
 
 
+def family(cell: dict) -> str:
+    """A cell's line in the steps curves: `cold` or its prior's name (`Setting.family`)."""
+    return cell["prior"] if cell["warm"] else "cold"
+
+
 def fewest_steps_within_ci(cells: Sequence[dict]) -> dict[str, int | None]:
     """Per family (cold, history, plan, random): the fewest DDIM steps whose success rate is at
     least the lower end of cold-10's 95% CI (one seed's `final` cells of one run)."""
@@ -76,8 +81,8 @@ def fewest_steps_within_ci(cells: Sequence[dict]) -> dict[str, int | None]:
     for cell in cells:
         if not on_steps_curve(cell):
             continue
-        family = cell["prior"] if cell["warm"] else "cold"
-        out.setdefault(family, None)
-        if cell["success_rate"] >= low and (out[family] is None or cell["steps"] < out[family]):
-            out[family] = cell["steps"]
+        line = family(cell)
+        out.setdefault(line, None)
+        if cell["success_rate"] >= low and (out[line] is None or cell["steps"] < out[line]):
+            out[line] = cell["steps"]
     return out
