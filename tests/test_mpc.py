@@ -240,13 +240,11 @@ def test_pen_expert_restarts_play_a_stream_that_succeeded_privately():
     from fastdp.envs.make import make_env, make_expert
 
     pytest.importorskip("gymnasium_robotics", reason="the adroit extra is not installed")
-    assert expert_config("adroit/pen").restarts == 8  # pen's default; the others play stream 0
-    assert [expert_config(f"adroit/{t}").restarts for t in ("door", "hammer", "relocate")] == [
-        0
-    ] * 3
+    for task in ("door", "hammer", "pen", "relocate"):
+        assert expert_config(f"adroit/{task}").restarts == 0  # off unless asked for
     env = make_env("adroit/pen", num_points=64)  # a point-cloud env, as collect records in
     tiny, seed = {"samples": 8, "horizon": 6, "knots": 2}, 2613022947
-    plain = make_expert("adroit/pen", {**tiny, "restarts": 0})
+    plain = make_expert("adroit/pen", tiny)
     assert _first_success(env, plain, seed) is None and plain.search_log == []
     expert = make_expert("adroit/pen", {**tiny, "restarts": 3})
     first = _first_success(env, expert, seed)

@@ -33,15 +33,16 @@ EXPERT_NAME = "AdroitMPCExpert"
 # (16 of 20 seeds against 9 of 20 at 0.2 s), and counting the swing only with the palm within
 # 5 cm of the handle (hold_radius) makes every demonstration take the handle the same way; with
 # 48 samples that succeeds on 18 of 20 (15 of 20 with 32); pen keeps its own planner, which
-# turns the pen on 11 of 20 seeds whatever its costs and settings, and 16 of 20 with up to 8
-# restarts (other noise streams tried privately before the episode).
+# turns the pen on 11 of 20 seeds whatever its costs and settings. restarts=8 turns 16 of those
+# 20, but FastDP trained on its 10 demonstrations lost 10 points (they cover other goals), so no
+# task restarts by default (docs/adroit.md).
 DEFAULT_CONFIGS: dict[str, MPCConfig] = {
     "door": MPCConfig(samples=64, horizon=20, knots=3, noise_std=0.6, replan_every=2),
     "relocate": MPCConfig(samples=32, horizon=20, knots=3, noise_std=0.6, replan_every=2),
     "hammer": MPCConfig(
         samples=48, horizon=30, knots=4, noise_std=0.6, replan_every=2, hold_radius=0.05
     ),
-    "pen": MPCConfig(samples=24, horizon=10, knots=3, noise_std=0.2, replan_every=1, restarts=8),
+    "pen": MPCConfig(samples=24, horizon=10, knots=3, noise_std=0.2, replan_every=1),
 }
 
 
