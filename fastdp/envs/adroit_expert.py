@@ -34,8 +34,8 @@ EXPERT_NAME = "AdroitMPCExpert"
 # 5 cm of the handle (hold_radius) makes every demonstration take the handle the same way; with
 # 48 samples that succeeds on 18 of 20 (15 of 20 with 32); pen keeps its own planner, which
 # turns the pen on 11 of 20 seeds whatever its costs and settings. restarts=8 turns 16 of those
-# 20, but FastDP trained on its 10 demonstrations lost 10 points (they cover other goals), so no
-# task restarts by default (docs/adroit.md).
+# 20, but FastDP trained on its 10 demonstrations did no better (two seeds: -4 points; they
+# cover other goals), so no task restarts by default (docs/adroit.md).
 DEFAULT_CONFIGS: dict[str, MPCConfig] = {
     "door": MPCConfig(samples=64, horizon=20, knots=3, noise_std=0.6, replan_every=2),
     "relocate": MPCConfig(samples=32, horizon=20, knots=3, noise_std=0.6, replan_every=2),
