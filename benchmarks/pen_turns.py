@@ -26,11 +26,10 @@ from fastdp.envs.mpc import physics_state
 BINS = ((-1.01, -0.35), (-0.35, 0.25), (0.25, 1.01))
 
 
-def start_cosine(env, seed: int) -> float:
+def start_cosine(env, probe, seed: int) -> float:
     """Cosine between the pen's and the goal's axes right after `env.reset(seed=seed)`."""
     env.reset(seed=int(seed))
     sim = env.unwrapped
-    _, probe, _ = task_cost("pen", sim.model, 0.0)
     pen, goal = _pen_orientation(probe.read(physics_state(sim.model, sim.data)[None, None]))
     return float(np.sum(pen * goal, axis=-1).ravel()[0])
 
@@ -56,6 +55,7 @@ def main() -> None:
     parser.add_argument("--demos", nargs="*", default=[], metavar="DATASET")
     args = parser.parse_args()
     env = make_env("adroit/pen", obs="state")
+    _, probe, _ = task_cost("pen", env.unwrapped.model, 0.0)  # one probe for every reset
     header = " | ".join(f"start cosine {lo:+.2f} to {hi:+.2f}" for lo, hi in BINS)
     print(f"| cell | successes | {header} |")
     print("|---|---|" + "---|" * len(BINS))
@@ -64,7 +64,7 @@ def main() -> None:
         cell = pick_cell(path, run or None, args.setting)
         outcomes = np.asarray(cell["outcomes"], dtype=bool)
         first = int(cell["eval_seed"])
-        cosines = np.array([start_cosine(env, first + j) for j in range(len(outcomes))])
+        cosines = np.array([start_cosine(env, probe, first + j) for j in range(len(outcomes))])
         parts = []
         for lo, hi in BINS:
             inside = (cosines >= lo) & (cosines < hi)
@@ -72,7 +72,7 @@ def main() -> None:
         print(f"| {item} | {int(outcomes.sum())}/{len(outcomes)} | {' | '.join(parts)} |")
     for dataset in args.demos:
         seeds = zarr.open(dataset, mode="r").attrs["episode_seeds"]
-        cosines = sorted(round(start_cosine(env, s), 2) for s in seeds)
+        cosines = sorted(round(start_cosine(env, probe, s), 2) for s in seeds)
         print(f"{dataset}: start cosines of its {len(seeds)} demonstrations {cosines}")
     env.close()
 
