@@ -246,7 +246,8 @@ def test_setting_grammar_rejects():
     with pytest.raises(FastDPError, match="'cold-10/ta0': at least 1 action per chunk"):
         parse_setting("cold-10/ta0")
     too_many = 'tasks = ["metaworld/reach"]\nsettings = ["cold-10/ta9"]\n'
-    with pytest.raises(FastDPError, match="'cold-10/ta9': 9 actions per chunk, but the horizon"):
+    refusal = "'cold-10/ta9': actions per chunk must be 1 to T_p=8, not 9"
+    with pytest.raises(FastDPError, match=refusal):
         spec_from_dict(tomllib.loads(too_many))  # the default T_p is 8
     assert training_setting({"warmup": True, "warmup_steps": 5}) == "warm-history-5"
     from fastdp.policy.config import PolicyConfig

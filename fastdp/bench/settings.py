@@ -132,11 +132,10 @@ def chunk_policy(policy, setting: Setting, device: str):
 
 def check_action_steps(setting: Setting, horizon: int) -> None:
     """FastDPError (one line) when a /taK setting executes more actions than a chunk has."""
-    if setting.action_steps is not None and setting.action_steps > horizon:
-        raise FastDPError(
-            f"setting {setting.name!r}: {setting.action_steps} actions per chunk, but the "
-            f"horizon T_p is {horizon}"
-        )
+    from fastdp.envs.chunk import check_action_steps as check
+
+    if setting.action_steps is not None:
+        check(setting.action_steps, horizon, f"setting {setting.name!r}: actions per chunk")
 
 
 def _chunk_runner(policy, setting: Setting, device: str):

@@ -88,9 +88,9 @@ def _load_onnx_policy(path: Path, threads: int, warmup, warmup_steps, prior):
 
 def _set_action_steps(policy, action_steps: int) -> None:
     """Execute `action_steps` actions of each chunk (the runner and OnnxPolicy.act read it)."""
-    horizon = int(policy.horizon)
-    if not 1 <= action_steps <= horizon:
-        raise FastDPError(f"--action-steps must be 1 to T_p={horizon}, not {action_steps}")
+    from fastdp.envs.chunk import check_action_steps
+
+    check_action_steps(action_steps, int(policy.horizon), "--action-steps")
     policy.n_action_steps = int(action_steps)
 
 

@@ -23,6 +23,7 @@ import numpy as np
 from fastdp.envs.adroit import AdroitTaskEnv, adroit_task
 from fastdp.envs.adroit_costs import task_cost
 from fastdp.envs.mpc import MPCConfig, MPCPlanner
+from fastdp.envs.noise import derived_seed
 from fastdp.errors import FastDPError
 
 EXPERT_NAME = "AdroitMPCExpert"
@@ -50,7 +51,7 @@ def noise_stream(seed: int, k: int) -> int:
     """The planner seed of restart `k` of the episode with env seed `seed` (k = 0: the seed)."""
     if k == 0:
         return int(seed)
-    return int(np.random.SeedSequence([int(seed), int(k)]).generate_state(1)[0])
+    return derived_seed(seed, k)
 
 
 def expert_config(task_name: str, overrides: dict[str, object] | None = None) -> MPCConfig:

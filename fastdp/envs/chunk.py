@@ -7,6 +7,14 @@ from collections import deque
 import gymnasium as gym
 import numpy as np
 
+from fastdp.errors import FastDPError
+
+
+def check_action_steps(action_steps: int, horizon: int, name: str) -> None:
+    """FastDPError (one line, naming `name`) unless 1 <= action_steps <= the chunk's T_p."""
+    if not 1 <= action_steps <= horizon:
+        raise FastDPError(f"{name} must be 1 to T_p={horizon}, not {action_steps}")
+
 
 def _stack_space(space: gym.spaces.Space, n: int) -> gym.spaces.Space:
     """The space of `n` observations of `space` stacked on a new first axis."""

@@ -18,6 +18,13 @@ from fastdp.errors import FastDPError
 NOISE_STREAM = 777  # the episode's noise generator: default_rng([reset seed, NOISE_STREAM])
 
 
+def derived_seed(seed: int, k: int) -> int:
+    """Seed number `k` derived from `seed`, a function of (seed, k) only: the env seed of a
+    collection attempt (`fastdp.sources.collect.attempt_seed`) and the noise stream of an Adroit
+    expert's restart (`fastdp.envs.adroit_expert.noise_stream`) both come from here."""
+    return int(np.random.SeedSequence([int(seed), int(k)]).generate_state(1)[0])
+
+
 def check_std(std: float, name: str) -> None:
     """FastDPError naming `name` (the flag or spec key) unless 0 <= std <= 1 (action units)."""
     if not 0.0 <= std <= 1.0:

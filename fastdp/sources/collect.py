@@ -20,7 +20,7 @@ from pathlib import Path
 
 import numpy as np
 
-from fastdp.envs.noise import ActionNoise, check_std
+from fastdp.envs.noise import ActionNoise, check_std, derived_seed
 from fastdp.envs.pointcloud import NUM_POINTS, RENDER_SIZE
 from fastdp.errors import FastDPError
 
@@ -102,7 +102,7 @@ class ResumeMismatch(FastDPError):
 
 def attempt_seed(seed: int, attempt: int) -> int:
     """The env seed of attempt `attempt`: a function of (seed, attempt) only."""
-    return int(np.random.SeedSequence([int(seed), int(attempt)]).generate_state(1)[0])
+    return derived_seed(seed, attempt)
 
 
 def run_expert_episode(env, expert, seed: int, image: bool) -> tuple[dict[str, np.ndarray], bool]:
