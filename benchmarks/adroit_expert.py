@@ -85,10 +85,11 @@ def run_episode(task: str, settings: dict, seed: int, full_length: bool, stages:
     }
 
 
-def _played(log: list[dict]) -> int | None:
-    """The restart whose private episode succeeded (0 without restarts), None if none did."""
+def _played(log: list[dict], success: bool) -> int | None:
+    """The restart whose episode succeeded (without restarts: 0, the live episode's own noise
+    stream), None if none did."""
     if not log:
-        return 0
+        return 0 if success else None
     return log[-1]["restart"] if log[-1]["success_step"] is not None else None
 
 
@@ -129,7 +130,9 @@ def run_task(
         # played (None: none succeeded privately), and whether the live episode's success
         # step is the one its private search found
         "search_s": float(np.mean([r["search_seconds"] for r in results])),
-        "restart_played": [_played(log) for log in logs],
+        "restart_played": [
+            _played(log, r["success"]) for log, r in zip(logs, results, strict=True)
+        ],
         "search_repeated": [
             not log or log[-1]["success_step"] == _steps_to(r["first_success_step"])
             for log, r in zip(logs, results, strict=True)
