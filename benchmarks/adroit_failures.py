@@ -33,7 +33,7 @@ from pathlib import Path
 
 import numpy as np
 
-from fastdp.envs.adroit_costs import GRASP_RADIUS, _dist, _pen_orientation, finger_bend
+from fastdp.envs.adroit_costs import GRASP_RADIUS, _dist, finger_bend, pen_orientation
 from fastdp.envs.mpc import physics_state
 
 # stage: (its value over one episode, from the probe's (T, ...) readings; threshold; reached when
@@ -112,7 +112,7 @@ def _hand_contacts(model, states: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
 
 
 def _alignment(p: dict) -> np.ndarray:
-    pen, goal = _pen_orientation(p)
+    pen, goal = pen_orientation(p)
     return np.sum(pen * goal, axis=-1)
 
 

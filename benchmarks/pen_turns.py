@@ -20,7 +20,7 @@ import numpy as np
 import zarr
 
 from fastdp.envs import make_env
-from fastdp.envs.adroit_costs import _pen_orientation, task_cost
+from fastdp.envs.adroit_costs import pen_orientation, task_cost
 from fastdp.envs.mpc import physics_state
 
 BINS = ((-1.01, -0.35), (-0.35, 0.25), (0.25, 1.01))
@@ -30,7 +30,7 @@ def start_cosine(env, probe, seed: int) -> float:
     """Cosine between the pen's and the goal's axes right after `env.reset(seed=seed)`."""
     env.reset(seed=int(seed))
     sim = env.unwrapped
-    pen, goal = _pen_orientation(probe.read(physics_state(sim.model, sim.data)[None, None]))
+    pen, goal = pen_orientation(probe.read(physics_state(sim.model, sim.data)[None, None]))
     return float(np.sum(pen * goal, axis=-1).ravel()[0])
 
 

@@ -159,7 +159,8 @@ def hammer_success(p: dict[str, np.ndarray]) -> np.ndarray:
     return _dist(p["S_target"], p["nail_goal"]) < 0.01
 
 
-def _pen_orientation(p: dict[str, np.ndarray]) -> tuple[np.ndarray, np.ndarray]:
+def pen_orientation(p: dict[str, np.ndarray]) -> tuple[np.ndarray, np.ndarray]:
+    """Unit axes (bottom to top) of the pen and of the goal pen, from a probe's positions."""
     pen = p["object_top"] - p["object_bottom"]
     goal = p["target_top"] - p["target_bottom"]
     pen = pen / np.linalg.norm(pen, axis=-1, keepdims=True)
@@ -169,7 +170,7 @@ def _pen_orientation(p: dict[str, np.ndarray]) -> tuple[np.ndarray, np.ndarray]:
 
 def pen_cost(p: dict[str, np.ndarray]) -> np.ndarray:
     """Pen axis to the goal axis, pen kept at the palm's goal ball (in the hand)."""
-    pen, goal = _pen_orientation(p)
+    pen, goal = pen_orientation(p)
     misalign = 1.0 - np.sum(pen * goal, axis=-1)
     position = _dist(p["Object"], p["eps_ball"])
     dropped = np.clip(0.075 - p["Object"][..., 2], 0.0, None)
@@ -177,7 +178,7 @@ def pen_cost(p: dict[str, np.ndarray]) -> np.ndarray:
 
 
 def pen_success(p: dict[str, np.ndarray]) -> np.ndarray:
-    pen, goal = _pen_orientation(p)
+    pen, goal = pen_orientation(p)
     return (_dist(p["Object"], p["eps_ball"]) < 0.075) & (np.sum(pen * goal, axis=-1) > 0.95)
 
 
