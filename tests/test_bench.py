@@ -179,6 +179,25 @@ def test_tables_put_the_default_start_beside_the_papers_warm_up():
     assert "| 80 ± 0 (n=1) | +40% |" in row5
 
 
+def test_runs_table_counts_the_evaluations_top5_picked_from():
+    from fastdp.bench.tables import render_tables
+
+    trained = {"epochs": 195, "steps": 1560, "time_s": 2618.0, "stopped": None}
+    base = {"task": "adroit/pen", "variant": "unet-small", "backbone": "unet", "horizon": 8,
+            "seed": 0, "run": "pen__unet-small__s0", "setting": "cold-10", "warm": False,
+            "steps": 10, "prior": "history", "start": "matched", "outcomes": [1, 0],
+            "episodes": 2, "successes": 1, "success_rate": 0.5, "ci95": [0.0, 1.0],
+            "latency_p50_ms": 300.0, "recipe": {"trained": trained}}  # fmt: skip
+    evaluations = [{"epoch": e, "success_rate": r} for e, r in ((40, 0.0), (80, 0.45),
+                   (120, 0.5), (160, 0.5), (195, 0.5))]  # fmt: skip
+    top5 = {**base, "protocol": "top5", "evaluations": evaluations, "success_rate": 0.39}
+    runs = render_tables([top5, {**base, "protocol": "final"}]).split("## Runs")[1]
+    row = next(line for line in runs.splitlines() if "pen__unet-small__s0" in line)
+    assert "| 195 | 1560 | 43.6 | 5 |" in row  # five evaluations: top5 is the mean of all
+    without = render_tables([{**base, "protocol": "final"}]).split("## Runs")[1]
+    assert "| 43.6 | – |" in next(line for line in without.splitlines() if "pen__" in line)
+
+
 def test_tables_put_fastdp_and_the_unet_side_by_side():
     from fastdp.bench.tables import render_tables
 

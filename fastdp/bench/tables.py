@@ -73,15 +73,19 @@ def render_tables(cells: list[dict], name: str = "bench", header: dict | None = 
 
 
 def _runs(cells) -> list[str]:
-    lines = ["", "## Runs", "", "| run | backbone | T_p | epochs | steps | train min | stopped |",
-             "|---|---|---|---|---|---|---|"]  # fmt: skip
+    # evaluations: how many evaluations during training top5 picked its best five from
+    lines = ["", "## Runs", "",
+             "| run | backbone | T_p | epochs | steps | train min | evaluations | stopped |",
+             "|---|---|---|---|---|---|---|---|"]  # fmt: skip
     for run in dict.fromkeys(c["run"] for c in cells if "recipe" in c):
         cell = next(c for c in cells if c["run"] == run and "recipe" in c)
         trained = cell["recipe"]["trained"]
         minutes = (trained.get("time_s") or 0) / 60
+        top5 = [c for c in cells if c["run"] == run and c.get("protocol") == "top5"]
+        evaluations = len(top5[0].get("evaluations", [])) if top5 else "–"
         lines.append(f"| {run} | {cell['backbone']} | {cell.get('horizon')} | "
                      f"{trained.get('epochs')} | {trained.get('steps')} | {minutes:.1f} | "
-                     f"{trained.get('stopped') or '–'} |")  # fmt: skip
+                     f"{evaluations} | {trained.get('stopped') or '–'} |")  # fmt: skip
     return lines
 
 
