@@ -6,6 +6,9 @@ records the action the expert chose: DART (Laskey et al., "DART: Noise Injection
 Imitation Learning", CoRL 2017). The expert acts from the state it is in, so it keeps correcting
 the noise. The noise of an episode comes from the seed of its reset, so a collection stays
 reproducible.
+
+`derived_seed(seed, k)` is the one formula for seeds derived from a seed: a collection attempt's
+env seed and an Adroit expert restart's noise stream.
 """
 
 from __future__ import annotations
