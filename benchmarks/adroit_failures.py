@@ -33,22 +33,22 @@ from pathlib import Path
 
 import numpy as np
 
-from fastdp.envs.adroit_costs import GRASP_RADIUS, _dist, finger_bend, pen_orientation
+from fastdp.envs.adroit_costs import GRASP_RADIUS, distance, finger_bend, pen_orientation
 from fastdp.envs.mpc import physics_state
 
 # stage: (its value over one episode, from the probe's (T, ...) readings; threshold; reached when
 # the value is below or above it). Thresholds are what the successful demonstrations reach.
 STAGES = {
     "door": {
-        "reach_min": (lambda p: np.min(_dist(p["S_grasp"], p["S_handle"])), 0.05, "below"),
+        "reach_min": (lambda p: np.min(distance(p["S_grasp"], p["S_handle"])), 0.05, "below"),
         "latch_max": (lambda p: np.max(p["latch"]), 1.3, "above"),
         "hinge_max": (lambda p: np.max(p["door_hinge"]), 0.25, "above"),
     },
     "hammer": {
-        "reach_min": (lambda p: np.min(_dist(p["S_grasp"], p["Object"])), 0.1, "below"),
+        "reach_min": (lambda p: np.min(distance(p["S_grasp"], p["Object"])), 0.1, "below"),
         "lift_max": (lambda p: np.max(p["Object"][:, 2] - p["Object"][0, 2]), 0.05, "above"),
-        "head_nail_min": (lambda p: np.min(_dist(p["tool"], p["S_target"])), 0.08, "below"),
-        "nail_goal_min": (lambda p: np.min(_dist(p["S_target"], p["nail_goal"])), 0.05, "below"),
+        "head_nail_min": (lambda p: np.min(distance(p["tool"], p["S_target"])), 0.08, "below"),
+        "nail_goal_min": (lambda p: np.min(distance(p["S_target"], p["nail_goal"])), 0.05, "below"),
         "held_steps": (lambda p: float(np.sum(_held_hammer(p))), 20, "above"),
         "thumb_steps": (lambda p: float(np.sum(p["thumb"] & _held_hammer(p))), 10, "above"),
         "flexion_near": (lambda p: _flexion_near(p), 0.5, "above"),
@@ -63,7 +63,7 @@ STAGES = {
 
 def _held(p: dict) -> np.ndarray:
     """Per step: the pen within the success radius (7.5 cm) of the palm's goal ball."""
-    return _dist(p["Object"], p["eps_ball"]) < 0.075
+    return distance(p["Object"], p["eps_ball"]) < 0.075
 
 
 def _steps_held(p: dict) -> float:
@@ -82,7 +82,7 @@ def _flexion_near(p: dict) -> float:
     """Median finger bend while the palm is within the grasp cost's radius (7 cm) of the hammer
     (at the closest step if it never is)."""
     flexion = finger_bend(p)
-    reach = _dist(p["S_grasp"], p["Object"])
+    reach = distance(p["S_grasp"], p["Object"])
     near = reach < GRASP_RADIUS
     return float(np.median(flexion[near]) if near.any() else flexion[np.argmin(reach)])
 

@@ -62,7 +62,8 @@ class Probe:
         return out
 
 
-def _dist(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+def distance(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """Euclidean distance between points along the last axis (metres for body positions)."""
     return np.linalg.norm(a - b, axis=-1)
 
 
@@ -72,7 +73,7 @@ def door_cost(p: dict[str, np.ndarray]) -> np.ndarray:
     Once the door is ajar the palm has to leave the handle to push the door's inside, so
     the reach term fades as the hinge opens.
     """
-    reach = _dist(p["S_grasp"], p["S_handle"]) * np.clip((1.2 - p["door_hinge"]) / 0.6, 0.1, 1.0)
+    reach = distance(p["S_grasp"], p["S_handle"]) * np.clip((1.2 - p["door_hinge"]) / 0.6, 0.1, 1.0)
     latch = np.clip(1.0 - p["latch"], 0.0, None)
     hinge = np.clip(1.57 - p["door_hinge"], 0.0, None)
     return reach + 0.5 * latch + 10.0 * hinge + 1e-4 * np.sum(p["qvel"] ** 2, axis=-1)
@@ -111,15 +112,15 @@ def _reach_from_above(palm: np.ndarray, obj: np.ndarray, hover: float = 0.05) ->
     horizontal = np.linalg.norm(palm[..., :2] - obj[..., :2], axis=-1)
     above = obj.copy()
     above[..., 2] = above[..., 2] + np.clip(2.0 * horizontal, 0.0, hover)
-    return _dist(palm, above)
+    return distance(palm, above)
 
 
 def relocate_cost(p: dict[str, np.ndarray]) -> np.ndarray:
     """Palm to the ball (from above), hand open on the way and closed at the ball, ball off the
     table and to the target."""
-    reach = _dist(p["S_grasp"], p["Object"])
+    reach = distance(p["S_grasp"], p["Object"])
     approach = _reach_from_above(p["S_grasp"], p["Object"])
-    to_target = _dist(p["Object"], p["target"])
+    to_target = distance(p["Object"], p["target"])
     lifted = np.clip(0.1 - p["Object"][..., 2], 0.0, None)
     grasp = _grasp(p, reach)
     velocity = 1e-4 * np.sum(p["qvel"] ** 2, axis=-1)
@@ -127,7 +128,7 @@ def relocate_cost(p: dict[str, np.ndarray]) -> np.ndarray:
 
 
 def relocate_success(p: dict[str, np.ndarray]) -> np.ndarray:
-    return _dist(p["Object"], p["target"]) < 0.1
+    return distance(p["Object"], p["target"]) < 0.1
 
 
 HEAD_FAR = 0.5  # m, head-nail distance counted while the hammer is not held (hold_radius)
@@ -141,11 +142,11 @@ def hammer_cost(p: dict[str, np.ndarray], hold_radius: float = 0.0) -> np.ndarra
     the handle (further away they are held at their worst: the head 0.5 m from the nail, the
     nail where it starts), so moving the hammer without the hand on it, fingertips hooked from
     7 cm away, earns nothing."""
-    reach = _dist(p["S_grasp"], p["Object"])
+    reach = distance(p["S_grasp"], p["Object"])
     approach = _reach_from_above(p["S_grasp"], p["Object"])
     grasp = _grasp(p, reach)
-    head = _dist(p["tool"], p["S_target"])
-    nail = _dist(p["S_target"], p["nail_goal"])
+    head = distance(p["tool"], p["S_target"])
+    nail = distance(p["S_target"], p["nail_goal"])
     if hold_radius > 0:
         off = reach >= hold_radius
         head = np.where(off, HEAD_FAR, head)
@@ -156,7 +157,7 @@ def hammer_cost(p: dict[str, np.ndarray], hold_radius: float = 0.0) -> np.ndarra
 
 
 def hammer_success(p: dict[str, np.ndarray]) -> np.ndarray:
-    return _dist(p["S_target"], p["nail_goal"]) < 0.01
+    return distance(p["S_target"], p["nail_goal"]) < 0.01
 
 
 def pen_orientation(p: dict[str, np.ndarray]) -> tuple[np.ndarray, np.ndarray]:
@@ -172,14 +173,14 @@ def pen_cost(p: dict[str, np.ndarray]) -> np.ndarray:
     """Pen axis to the goal axis, pen kept at the palm's goal ball (in the hand)."""
     pen, goal = pen_orientation(p)
     misalign = 1.0 - np.sum(pen * goal, axis=-1)
-    position = _dist(p["Object"], p["eps_ball"])
+    position = distance(p["Object"], p["eps_ball"])
     dropped = np.clip(0.075 - p["Object"][..., 2], 0.0, None)
     return misalign + 2.0 * position + 20.0 * dropped + 1e-4 * np.sum(p["qvel"] ** 2, axis=-1)
 
 
 def pen_success(p: dict[str, np.ndarray]) -> np.ndarray:
     pen, goal = pen_orientation(p)
-    return (_dist(p["Object"], p["eps_ball"]) < 0.075) & (np.sum(pen * goal, axis=-1) > 0.95)
+    return (distance(p["Object"], p["eps_ball"]) < 0.075) & (np.sum(pen * goal, axis=-1) > 0.95)
 
 
 # task -> (sites, bodies, joints) the cost reads, cost, success
