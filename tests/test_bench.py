@@ -14,7 +14,7 @@ import tomllib
 from helpers import run_cli
 
 from fastdp.bench import stats
-from fastdp.bench.cells import top5_cell
+from fastdp.bench.cells import describe_cpu, top5_cell
 from fastdp.bench.outputs import curve_from_cells
 from fastdp.bench.runner import plan, run_bench
 from fastdp.bench.settings import DEFAULT_START, parse_setting, training_setting
@@ -109,6 +109,22 @@ def test_top5_pools_the_best_five_evaluations(tmp_path):
     half = math.sqrt(z2) * math.sqrt(0.0009 + z2 / 40000) / (1 + z2 / 100)
     assert cell["ci95"] == pytest.approx([center - half, center + half])
     assert cell["ci95"] == pytest.approx([0.8256, 0.9448], abs=1e-4)
+
+
+def test_the_machine_note_tells_cpu_generations_apart():
+    """Two VMs that both say "AMD EPYC" (a Zen 2 and a Zen 5 here) train to different floats:
+    the note names family, model and vector width, from the first processor's block only."""
+    zen2 = (
+        "processor\t: 0\nmodel name\t: AMD EPYC\ncpu family\t: 23\nmodel\t\t: 49\n"
+        "flags\t\t: fpu avx2 fma\n"
+    )
+    zen5 = zen2.replace("23", "26").replace("49", "2").replace("avx2 fma", "avx2 avx512f fma")
+    assert describe_cpu(zen2) == "AMD EPYC (family 23 model 49, avx2)"
+    assert describe_cpu(zen5 + "\nprocessor\t: 1\nmodel name\t: other\n") == (
+        "AMD EPYC (family 26 model 2, avx512)"
+    )
+    assert describe_cpu("model name\t: Some ARM\n") == "Some ARM"
+    assert describe_cpu("processor\t: 0\n") == ""
 
 
 def test_mcnemar_and_the_pooled_pair_by_hand():

@@ -121,13 +121,33 @@ def recipe(run: Path) -> dict:
 
 
 def machine() -> str:
-    """The CPU model and logical CPU count (a note beside every absolute time)."""
-    cpu = platform.processor() or platform.machine()
+    """The CPU model, family and vector width, and the logical CPU count (a note beside every
+    absolute time; two VMs that both say "AMD EPYC" can be different generations, whose float
+    results and speeds differ)."""
     try:
-        for line in Path("/proc/cpuinfo").read_text().splitlines():
-            if line.startswith("model name"):
-                cpu = line.split(":", 1)[1].strip()
-                break
+        cpu = describe_cpu(Path("/proc/cpuinfo").read_text())
     except OSError:
-        pass
-    return f"{cpu}, {os.cpu_count()} logical CPUs"
+        cpu = ""
+    return f"{cpu or platform.processor() or platform.machine()}, {os.cpu_count()} logical CPUs"
+
+
+def describe_cpu(cpuinfo: str) -> str:
+    """`model name (family F model M, avx512|avx2)` from the text of /proc/cpuinfo (its first
+    processor); the parts it lacks are left out, "" when it has no model name."""
+    fields: dict[str, str] = {}
+    for line in cpuinfo.splitlines():
+        if not line.strip():
+            break  # the end of the first processor's block
+        key, _, value = line.partition(":")
+        fields.setdefault(key.strip(), value.strip())
+    name = fields.get("model name", "")
+    if not name:
+        return ""
+    flags = fields.get("flags", "").split()
+    width = next((f for f in ("avx512f", "avx2") if f in flags), None)
+    parts = []
+    if "cpu family" in fields:
+        parts.append(f"family {fields['cpu family']} model {fields.get('model', '?')}")
+    if width:
+        parts.append(width.removesuffix("f"))
+    return f"{name} ({', '.join(parts)})" if parts else name
