@@ -214,6 +214,21 @@ def test_runs_table_counts_the_evaluations_top5_picked_from():
     assert "| 43.6 | – |" in next(line for line in without.splitlines() if "pen__" in line)
 
 
+def test_tables_name_each_machine_when_a_resumed_bench_used_two():
+    from fastdp.bench.tables import render_tables
+
+    base = {"task": "adroit/door", "variant": "a", "backbone": "mamba", "horizon": 8,
+            "seed": 0, "run": "door__a__s0", "setting": "cold-10", "warm": False, "steps": 10,
+            "prior": "history", "start": "matched", "outcomes": [1, 0], "episodes": 2,
+            "successes": 1, "success_rate": 0.5, "ci95": [0.0, 1.0], "latency_p50_ms": 30.0,
+            "protocol": "final", "machine": "Zen 2"}  # fmt: skip
+    other = {**base, "variant": "b", "run": "door__b__s0", "machine": "Zen 5"}
+    tables = render_tables([base, {**base, "setting": "cold-5", "steps": 5}, other])
+    note = next(line for line in tables.splitlines() if line.startswith("Cells measured on"))
+    assert "Zen 2: door__a__s0; Zen 5: door__b__s0." in note
+    assert "Cells measured on" not in render_tables([base, {**other, "machine": "Zen 2"}])
+
+
 def test_tables_put_fastdp_and_the_unet_side_by_side():
     from fastdp.bench.tables import render_tables
 

@@ -66,10 +66,25 @@ def render_tables(cells: list[dict], name: str = "bench", header: dict | None = 
         "",
         f"Machine: {(header or {}).get('machine', '–')}.",
     ]
+    lines += _machines(ok)
     lines += _runs(ok) + _table4(ok) + _table5(ok) + _table6(ok) + _versus(ok) + _pairs(ok)
     lines += _probe(ok)
     lines += _failures(cells)
     return "\n".join(lines) + "\n"
+
+
+def _machines(cells: list[dict]) -> list[str]:
+    """Which runs each machine measured, when a resumed bench's cells come from more than one
+    (their latencies, and a pairing across them, compare the machines too)."""
+    runs: dict[str, list[str]] = {}
+    for c in cells:
+        if c.get("machine"):
+            names = runs.setdefault(c["machine"], [])
+            names += [] if c["run"] in names else [c["run"]]
+    if len(runs) < 2:
+        return []
+    listed = "; ".join(f"{m}: {', '.join(names)}" for m, names in runs.items())
+    return ["", f"Cells measured on different machines (compare across them with care): {listed}."]
 
 
 def _runs(cells) -> list[str]:
