@@ -457,6 +457,8 @@ def test_bench_json_has_every_cell_with_the_schema(bench):
         assert cell["variant"] == "tiny" and cell["backbone"] == "mamba"
         assert cell["budget"] == {"epochs": 1, "budget_minutes": None, "max_minutes": None}
         assert cell["recipe"]["trained"]["epochs"] == 1
+        kept = cell["recipe"]["demonstrations"]  # which collection attempts the data kept
+        assert len(kept["episode_attempts"]) == len(kept["episode_seeds"]) == 2
         assert cell["config"]["policy"]["hidden_dim"] == 32
     final = {c["setting"]: c for c in ok if c["protocol"] == "final"}
     assert final["cold-2"]["episodes"] == 2 and final["warm-plan-1"]["episodes"] == 3

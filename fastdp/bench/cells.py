@@ -116,8 +116,23 @@ def recipe(run: Path) -> dict:
     return {
         "train": config.get("train"),
         "dataset": config.get("dataset"),
+        "demonstrations": _demonstrations(config.get("dataset")),
         "trained": {k: summary.get(k) for k in keep},
     }
+
+
+def _demonstrations(dataset: str | None) -> dict | None:
+    """Which collection attempts (and their env seeds) the dataset kept: datasets are not
+    committed, and two machines can keep different attempts of the same seeds."""
+    from fastdp.data.replay_buffer import ReplayBuffer
+
+    try:
+        attrs = ReplayBuffer.open(dataset).attrs if dataset else {}
+    except Exception:  # a moved or imported dataset: the cell is still worth keeping
+        return None
+    if "episode_attempts" not in attrs:
+        return None
+    return {k: attrs.get(k) for k in ("episode_attempts", "episode_seeds", "next_attempt")}
 
 
 def machine() -> str:
