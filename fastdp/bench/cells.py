@@ -125,10 +125,11 @@ def _demonstrations(dataset: str | None) -> dict | None:
     """Which collection attempts (and their env seeds) the dataset kept: datasets are not
     committed, and two machines can keep different attempts of the same seeds."""
     from fastdp.data.replay_buffer import ReplayBuffer
+    from fastdp.errors import FastDPError
 
     try:
         attrs = ReplayBuffer.open(dataset).attrs if dataset else {}
-    except Exception:  # a moved or imported dataset: the cell is still worth keeping
+    except FastDPError:  # open's one error type; a moved dataset: the cell is still worth keeping
         return None
     if "episode_attempts" not in attrs:
         return None

@@ -76,11 +76,10 @@ def render_tables(cells: list[dict], name: str = "bench", header: dict | None = 
 def _machines(cells: list[dict]) -> list[str]:
     """Which runs each machine measured, when a resumed bench's cells come from more than one
     (their latencies, and a pairing across them, compare the machines too)."""
-    runs: dict[str, list[str]] = {}
+    runs: dict[str, dict[str, None]] = {}  # machine -> its runs, in the cells' order
     for c in cells:
         if c.get("machine"):
-            names = runs.setdefault(c["machine"], [])
-            names += [] if c["run"] in names else [c["run"]]
+            runs.setdefault(c["machine"], {})[c["run"]] = None
     if len(runs) < 2:
         return []
     listed = "; ".join(f"{m}: {', '.join(names)}" for m, names in runs.items())
